@@ -1,0 +1,342 @@
+"""Progressive Neural Network policy/value model (thesis Sec. 3.1, eq. 3.1, Table 4.2, Appendix A).
+
+A PNN is a list of columns. Column 1 is the base agent; every later column c has, in each layer after the
+first (heads included), a lateral adapter that reads the same layer's input of all earlier columns t < c:
+
+    h_c^(l+1) = Phi( W_c h_c^(l) + A_c Phi( sum_{t<c} V_{t:c} alpha_{t:c} h_t^(l) ) )        (eq. 3.1)
+
+Earlier columns are frozen. Their activations do not depend on the trainable column, so a trainer can compute
+them once per batch (`lateral_inputs`) and pass them to `forward(..., laterals=...)` in every PPO epoch.
+
+Columns are indexed from 0 in code; command lines, logs and files number them from 1 ("context 1").
+
+    python pnn.py --num-actions 9 --columns 3      # per-layer summary and Table 4.3 counts
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+# Table 4.2: (filters, kernel, stride, ZeroPad2d (left, right, top, bottom)); the pads give 84->88 and 21->24
+# as in Appendix A.1, so the outputs are 21x21, 11x11 and 1x1.
+CONV_LAYERS = ((16, 8, 4, (2, 2, 2, 2)), (32, 4, 2, (1, 2, 1, 2)), (256, 11, 1, (0, 0, 0, 0)))
+CHECKPOINT_FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that is missing, unreadable or not what the caller expects (one-line message)."""
+
+
+def _init_layer(layer: nn.Module, std: float) -> nn.Module:
+    # CleanRL initialisation: orthogonal weights with gain `std`, zero bias.
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, 0.0)
+    return layer
+
+
+class PNNBlock(nn.Module):
+    """One layer of one column: its own layer W and, for columns > 1, the adapter V (per earlier column), alpha, A."""
+
+    def __init__(self, make_layer, make_lateral, num_earlier: int, relu: bool, alpha_init: float, std: float,
+                 pad: tuple[int, int, int, int] | None = None):
+        super().__init__()
+        self.pad = nn.ZeroPad2d(pad) if pad is not None and any(pad) else nn.Identity()
+        self.relu = relu
+        self.W = _init_layer(make_layer(), std)
+        self.V = nn.ModuleList(_init_layer(make_lateral(), 1.0 if not relu else math.sqrt(2)) for _ in range(num_earlier))
+        # one learnable importance scalar per earlier column (Table 4.1: initialised to 0.01)
+        self.alpha = nn.Parameter(torch.full((num_earlier,), float(alpha_init))) if num_earlier else None
+        self.A = _init_layer(make_layer(), std) if num_earlier else None
+
+    def phi(self, x: torch.Tensor) -> torch.Tensor:
+        # Phi = ReLU in hidden layers; identity in the heads (Appendix A.2: Identity-54/57 around the head adapter)
+        return torch.relu(x) if self.relu else x
+
+    def forward(self, h_own: torch.Tensor, h_earlier: torch.Tensor | None) -> torch.Tensor:
+        out = self.W(self.pad(h_own))
+        if self.A is not None:
+            # eq. 3.1: A_c Phi(sum_t V_{t:c} alpha_{t:c} h_t), A with the same padding, kernel and stride as W
+            lateral = sum(V(self.alpha[t] * h_earlier[t]) for t, V in enumerate(self.V))
+            out = out + self.A(self.pad(self.phi(lateral)))
+        return self.phi(out)
+
+
+class Column(nn.Module):
+    """One complete sub-network: hidden blocks, then a policy head and a value head on the same features."""
+
+    def __init__(self, arch: dict, index: int):
+        super().__init__()
+        num_earlier, alpha_init, num_actions = index, arch["alpha_init"], arch["num_actions"]
+        blocks = []
+        if arch["kind"] == "conv":
+            in_channels = arch["obs_shape"][0]
+            for layer, (filters, kernel, stride, pad) in enumerate(arch["conv_layers"]):
+                def conv(i=in_channels, f=filters, k=kernel, s=stride):
+                    return nn.Conv2d(i, f, k, s)
+                def conv1x1(i=in_channels):  # V keeps the channel count (Appendix A.2: Conv2d-19, 272 params)
+                    return nn.Conv2d(i, i, 1)
+                blocks.append(PNNBlock(conv, conv1x1, num_earlier if layer > 0 else 0, True, alpha_init,
+                                       math.sqrt(2), tuple(pad)))
+                in_channels = filters
+            features = in_channels
+        else:
+            features = arch["obs_shape"][0]
+            for layer, width in enumerate(arch["mlp_hidden"]):
+                def linear(i=features, o=width):
+                    return nn.Linear(i, o)
+                def lateral(i=features):
+                    return nn.Linear(i, i)
+                blocks.append(PNNBlock(linear, lateral, num_earlier if layer > 0 else 0, True, alpha_init,
+                                       math.sqrt(2)))
+                features = width
+        self.blocks = nn.ModuleList(blocks)
+        self.kind = arch["kind"]
+
+        def head(out: int):
+            return lambda: nn.Linear(features, out)
+        lateral_fc = lambda: nn.Linear(features, features)  # noqa: E731  (Appendix A.2: Linear-52, 65,792 params)
+        # CleanRL: policy head std 0.01 (near-uniform initial policy), value head std 1.0
+        self.policy_head = PNNBlock(head(num_actions), lateral_fc, num_earlier, False, alpha_init, 0.01)
+        self.value_head = PNNBlock(head(1), lateral_fc, num_earlier, False, alpha_init, 1.0)
+
+    def features(self, x: torch.Tensor, laterals: list[torch.Tensor] | None) -> list[torch.Tensor]:
+        """The input of every layer after the first: [h^(1), ..., h^(L)], the last one flattened for the heads."""
+        hiddens, h = [], x
+        for layer, block in enumerate(self.blocks):
+            h = block(h, laterals[layer - 1] if layer > 0 and laterals else None)
+            if layer == len(self.blocks) - 1:
+                h = h.flatten(1)
+            hiddens.append(h)
+        return hiddens
+
+    def heads(self, h: torch.Tensor, lateral: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.policy_head(h, lateral), self.value_head(h, lateral).squeeze(-1)
+
+
+class PNN(nn.Module):
+    """Actor-critic PNN. `forward(obs, column)` returns (logits, value) of that column."""
+
+    def __init__(self, obs_shape: tuple[int, ...], num_actions: int, num_columns: int = 1, alpha_init: float = 0.01,
+                 mlp_hidden: tuple[int, ...] = (64, 64), seed: int | None = None):
+        super().__init__()
+        obs_shape = tuple(int(d) for d in obs_shape)
+        if len(obs_shape) not in (1, 3):
+            raise ValueError(f"PNN: obs_shape must be (channels, height, width) or (features,), got {obs_shape}")
+        if num_columns < 1:
+            raise ValueError(f"PNN: num_columns must be >= 1, got {num_columns}")
+        self.arch = {
+            "format_version": CHECKPOINT_FORMAT_VERSION,
+            "kind": "conv" if len(obs_shape) == 3 else "mlp",
+            "obs_shape": list(obs_shape),
+            "num_actions": int(num_actions),
+            "alpha_init": float(alpha_init),
+            "conv_layers": [[f, k, s, list(p)] for f, k, s, p in CONV_LAYERS],
+            "mlp_hidden": [int(w) for w in mlp_hidden],
+        }
+        self.columns = nn.ModuleList()
+        for _ in range(num_columns):
+            self.add_column(seed)
+
+    # ----- structure -------------------------------------------------------------------------------------------
+    @property
+    def num_columns(self) -> int:
+        return len(self.columns)
+
+    @property
+    def num_actions(self) -> int:
+        return self.arch["num_actions"]
+
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        return tuple(self.arch["obs_shape"])
+
+    def architecture(self) -> dict:
+        return {**self.arch, "num_columns": self.num_columns}
+
+    def add_column(self, seed: int | None = None) -> None:
+        """Append a freshly initialised column with adapters from all earlier ones, and freeze the earlier ones."""
+        for column in self.columns:
+            column.requires_grad_(False)
+            column.eval()
+        index = len(self.columns)
+        with torch.random.fork_rng(devices=[]):
+            if seed is not None:
+                torch.manual_seed(seed + 1000 * index)  # reproducible from the seed, distinct per column
+            column = Column(self.arch, index)
+        device = next(self.columns[0].parameters()).device if index else torch.device("cpu")
+        self.columns.append(column.to(device))
+
+    def train(self, mode: bool = True) -> "PNN":
+        super().train(mode)
+        for column in self.columns[:-1]:
+            column.eval()  # frozen columns always run in eval mode
+        return self
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def _column_index(self, column: int) -> int:
+        if not -self.num_columns <= column < self.num_columns:
+            raise IndexError(f"column {column} does not exist: the model has {self.num_columns} column(s)")
+        return column % self.num_columns
+
+    # ----- forward ---------------------------------------------------------------------------------------------
+    def _preprocess(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.dtype == torch.uint8:
+            return obs.float() / 255.0  # Table 4.2 input: frames scaled to [0, 1]
+        return obs.float()
+
+    def _stacked_laterals(self, hiddens: list[list[torch.Tensor]]) -> list[torch.Tensor] | None:
+        # hiddens[t][l] -> laterals[l] of shape (num_earlier, batch, ...)
+        if not hiddens:
+            return None
+        return [torch.stack([h[layer] for h in hiddens]) for layer in range(len(hiddens[0]))]
+
+    @torch.no_grad()
+    def lateral_inputs(self, obs: torch.Tensor, column: int = -1) -> list[torch.Tensor] | None:
+        """Activations of the frozen columns < `column` that its adapters read; None for column 1."""
+        c = self._column_index(column)
+        x = self._preprocess(obs)
+        hiddens: list[list[torch.Tensor]] = []
+        for t in range(c):
+            hiddens.append(self.columns[t].features(x, self._stacked_laterals(hiddens)))
+        return self._stacked_laterals(hiddens)
+
+    def forward(self, obs: torch.Tensor, column: int = -1,
+                laterals: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        c = self._column_index(column)
+        if laterals is None and c > 0:
+            laterals = self.lateral_inputs(obs, c)
+        hiddens = self.columns[c].features(self._preprocess(obs), laterals)
+        return self.columns[c].heads(hiddens[-1], laterals[-1] if laterals else None)
+
+    # ----- checkpoints -----------------------------------------------------------------------------------------
+    @classmethod
+    def from_checkpoint(cls, checkpoint: str | Path | dict, expect: dict | None = None) -> "PNN":
+        """Rebuild a model from a checkpoint path (or its loaded dict); `expect` maps architecture fields to values."""
+        where = "checkpoint" if isinstance(checkpoint, dict) else str(checkpoint)
+        ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint)
+        arch = ckpt["model"]["architecture"]
+        for field, value in (expect or {}).items():
+            found = arch.get(field)
+            if (list(found) if isinstance(found, (list, tuple)) else found) != (
+                    list(value) if isinstance(value, (list, tuple)) else value):
+                raise CheckpointError(f"{where}: architecture field '{field}' is {found}, expected {value}")
+        model = cls(arch["obs_shape"], arch["num_actions"], arch["num_columns"], arch["alpha_init"],
+                    tuple(arch["mlp_hidden"]))
+        try:
+            model.load_state_dict(ckpt["model"]["state_dict"])
+        except RuntimeError as e:
+            first = str(e).strip().splitlines()[0]
+            raise CheckpointError(f"{where}: field 'model.state_dict' does not match its architecture ({first})")
+        return model
+
+
+def save_checkpoint(path: str | Path, model: PNN, **extra) -> None:
+    """Write {"model": {"architecture", "state_dict"}, **extra} atomically: a crash never leaves a torn file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"model": {"architecture": model.architecture(),
+                         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}}, **extra}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint dict (tensors and plain Python values only) with one-line errors for bad files."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for truncated or foreign files
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: "
+                              f"{str(e).strip().splitlines()[0] if str(e).strip() else 'no detail'})")
+    model = ckpt.get("model") if isinstance(ckpt, dict) else None
+    if not isinstance(model, dict) or "architecture" not in model or "state_dict" not in model:
+        raise CheckpointError(f"{path}: field 'model' missing or incomplete, expected {{'architecture', 'state_dict'}}")
+    arch = model["architecture"]
+    if arch.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+        raise CheckpointError(f"{path}: field 'model.architecture.format_version' is {arch.get('format_version')}, "
+                              f"expected {CHECKPOINT_FORMAT_VERSION}")
+    return ckpt
+
+
+# ----- parameter counts and summary (Table 4.3, Appendix A) ----------------------------------------------------
+@dataclass
+class ParameterCounts:
+    total: int  # conv/linear weights and biases of all columns (Table 4.3 "Network Capacity")
+    trainable: int  # the same, of the trainable column only (Table 4.3 "Trainable Parameters")
+    alpha: int  # adapter importance scalars, reported separately
+
+
+def count_parameters(model: PNN) -> ParameterCounts:
+    total = trainable = alpha = 0
+    for name, p in model.named_parameters():
+        if name.endswith(".alpha"):
+            alpha += p.numel()
+            continue
+        total += p.numel()
+        trainable += p.numel() if p.requires_grad else 0
+    return ParameterCounts(total, trainable, alpha)
+
+
+def summary(model: PNN) -> str:
+    """Per-layer table like Appendix A: column, layer, part (W / V_t / A / alpha), output shape, parameters."""
+    x = torch.zeros((1, *model.obs_shape), dtype=torch.uint8 if model.arch["kind"] == "conv" else torch.float32)
+    shapes: dict[nn.Module, tuple] = {}
+    hooks = [m.register_forward_hook(lambda mod, i, o: shapes.__setitem__(mod, tuple(o.shape[1:])))
+             for m in model.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    with torch.no_grad():
+        for c in range(model.num_columns):
+            model(x, c)  # run every column's heads so each layer reports its output shape
+    for h in hooks:
+        h.remove()
+    rows = [f"{'column':>6}  {'layer':<12} {'part':<6} {'output shape':<16} {'params':>10}"]
+    for c, column in enumerate(model.columns):
+        names = [f"conv{i + 1}" if model.arch["kind"] == "conv" else f"fc{i + 1}" for i in range(len(column.blocks))]
+        for name, block in [*zip(names, column.blocks), ("policy_head", column.policy_head),
+                            ("value_head", column.value_head)]:
+            parts = [("W", block.W)] + [(f"V{t + 1}", v) for t, v in enumerate(block.V)]
+            parts += [("A", block.A)] if block.A is not None else []
+            for part, layer in parts:
+                n = sum(p.numel() for p in layer.parameters())
+                rows.append(f"{c + 1:>6}  {name:<12} {part:<6} {str(list(shapes.get(layer, ()))):<16} {n:>10,}")
+            if block.alpha is not None:
+                rows.append(f"{c + 1:>6}  {name:<12} {'alpha':<6} {'':<16} {block.alpha.numel():>10,}")
+    counts = count_parameters(model)
+    rows += [f"Total params (weights+biases): {counts.total:,}", f"Trainable params: {counts.trainable:,}",
+             f"Non-trainable params: {counts.total - counts.trainable:,}", f"Alpha scalars: {counts.alpha:,}"]
+    return "\n".join(rows)
+
+
+@dataclass
+class SummaryArgs:
+    num_actions: int = 9
+    """number of actions of the game (9 for Asterix / WizardOfWor as in Table 4.3)"""
+    columns: int = 1
+    """number of columns"""
+    obs_shape: tuple[int, ...] = (4, 84, 84)
+    """observation shape: (4, 84, 84) for the Atari stack, (d,) for an MLP column"""
+    alpha_init: float = 0.01
+    """initial value of every adapter scalar alpha (Table 4.1)"""
+
+
+if __name__ == "__main__":
+    import tyro
+
+    args = tyro.cli(SummaryArgs)
+    print(summary(PNN(args.obs_shape, args.num_actions, args.columns, args.alpha_init)))

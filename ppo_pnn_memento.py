@@ -1,0 +1,517 @@
+"""PPO trainer for the base, Memento and Memento-PNN agents (thesis Sec. 3.3, 4.1.4), in the style of CleanRL.
+
+One script, four modes, chosen by flags:
+    base agent          python ppo_pnn_memento.py --env-id BreakoutNoFrameskip-v4
+    continued base      python ppo_pnn_memento.py --init-checkpoint runs/base/best.pt
+    Memento-PNN         python ppo_pnn_memento.py --init-checkpoint runs/base/best.pt --memento-buffer buf1.npz
+    Memento agent       python ppo_pnn_memento.py --init-checkpoint runs/base/best.pt --memento-buffer buf1.npz \
+                            --no-add-column
+Read top to bottom: Args, setup (checkpoint, buffer, envs, model), rollout, GAE, PPO update, logging,
+checkpoints. Defaults are Table 4.1 plus the RLlib Atari PPO settings the thesis ran with.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+
+from memento_env import MementoBuffer, check_same_game, make_vector_env
+from pnn import PNN, load_checkpoint, save_checkpoint
+
+
+@dataclass
+class Args:
+    exp_name: str = Path(__file__).stem
+    """the name of this experiment (part of the run name)"""
+    seed: int = 1
+    """seed of the experiment (torch, envs, new column initialisation)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic CPU algorithms"""
+    cuda: bool = True
+    """use the GPU when one is available"""
+    wandb_mode: Literal["online", "offline", "disabled"] = "offline"
+    """wandb mode: offline needs no account or network (`wandb sync runs/<run>/wandb/offline-run-*` later)"""
+    wandb_project: str = "memento-pnn"
+    """the wandb project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of the wandb project"""
+
+    # Environment and stage inputs
+    env_id: str | None = None
+    """the game id (default: the init checkpoint's game, else BreakoutNoFrameskip-v4)"""
+    init_checkpoint: str | None = None
+    """checkpoint to start from (continued base, Memento or Memento-PNN); None trains a fresh base agent"""
+    memento_buffer: str | None = None
+    """Memento buffer (.npz from evaluate_memento_buffer.py): train on the Memento environment it defines"""
+    add_column: bool = True
+    """with --memento-buffer: add a new PNN column (Memento-PNN); --no-add-column keeps training the last
+    column (the single-column Memento agent)"""
+    resume: str | None = None
+    """continue an interrupted run from its runs/<run>/latest.pt (all other flags are taken from it)"""
+    total_timesteps: int = 100_000_000
+    """total agent steps (over all envs) of this run (Sec. 4.1.2: 100M after the checkpoint)"""
+    max_episode_frames: int = 108_000
+    """emulator frames after which a game is truncated"""
+    clip_rewards: bool = True
+    """train on sign-clipped rewards (episode statistics are always raw)"""
+
+    # PPO (Table 4.1 and RLlib's Atari PPO)
+    learning_rate: float = 5e-5
+    """the Adam learning rate"""
+    anneal_lr: bool = False
+    """linearly anneal the learning rate to 0 over the run"""
+    num_envs: int = 50
+    """parallel environments (50 x 100 steps = the 5000-sample batch of Table 4.1)"""
+    num_steps: int = 100
+    """rollout fragment length per env and update (Table 4.1: 100)"""
+    num_minibatches: int = 10
+    """minibatches per epoch (5000 / 10 = SGD batch 500, Table 4.1)"""
+    update_epochs: int = 10
+    """SGD epochs per batch (RLlib num_sgd_iter)"""
+    gamma: float = 0.99
+    """discount factor (Table 4.1)"""
+    gae_lambda: float = 0.95
+    """GAE lambda (Table 4.1)"""
+    norm_adv: bool = True
+    """standardise advantages over the whole batch (RLlib)"""
+    clip_coef: float = 0.1
+    """PPO surrogate clip epsilon (Table 4.1)"""
+    kl_coeff: float = 0.5
+    """initial coefficient beta of the KL penalty (Table 4.1)"""
+    kl_target: float = 0.01
+    """KL target d_target for adapting beta (Table 4.1, eq. 2.32)"""
+    ent_coef: float = 0.01
+    """entropy bonus coefficient"""
+    vf_coef: float = 1.0
+    """value loss coefficient"""
+    vf_clip: float = 10.0
+    """value clipping: the new value may move at most this far from the rollout's value"""
+    max_grad_norm: float | None = None
+    """global gradient-norm clip (None: off, as in the thesis)"""
+    alpha_init: float = 0.01
+    """initial value of the new column's adapter scalars alpha (Table 4.1)"""
+    mlp_hidden: tuple[int, ...] = (64, 64)
+    """hidden sizes of MLP columns (vector observations only, e.g. CartPole-v1)"""
+
+    # Checkpoints and plateau
+    save_every_updates: int = 10
+    """write latest.pt every this many updates (and always at exit)"""
+    score_window_episodes: int = 100
+    """episodes in the moving average of the game score (best.pt and plateau detection)"""
+    plateau_window_steps: int = 10_000_000
+    """a plateau: no improvement of the smoothed game score over this many agent steps"""
+    plateau_min_improvement: float = 0.01
+    """relative improvement of the smoothed game score that still counts as progress"""
+    stop_on_plateau: bool = False
+    """stop the run (writing its checkpoints) when a plateau is detected"""
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+
+# ----- pure pieces: GAE, KL adaptation, plateau ------------------------------------------------------------------
+def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
+                gamma: float, gae_lambda: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Advantages and value targets for a (T, N) fragment. dones[t] = the episode ended with the action of step t
+    (its reward is the last of the episode, obs[t + 1] starts a new one), so no bootstrap across it; the fragment
+    end bootstraps from next_value (V of the observation after the last step)."""
+    advantages = torch.zeros_like(rewards)
+    last_advantage = torch.zeros_like(next_value)
+    for t in reversed(range(rewards.shape[0])):
+        nonterminal = 1.0 - dones[t]
+        next_values = next_value if t == rewards.shape[0] - 1 else values[t + 1]
+        delta = rewards[t] + gamma * next_values * nonterminal - values[t]
+        last_advantage = delta + gamma * gae_lambda * nonterminal * last_advantage
+        advantages[t] = last_advantage
+    return advantages, advantages + values
+
+
+def adapt_kl_coeff(kl_coeff: float, kl: float, kl_target: float) -> float:
+    """eq. 2.32: halve beta when the KL is below d_target / 1.5, double it when above d_target * 1.5."""
+    if kl < kl_target / 1.5:
+        return kl_coeff / 2
+    if kl > kl_target * 1.5:
+        return kl_coeff * 2
+    return kl_coeff
+
+
+def plateau_reached(history: list[tuple[int, float]], window_steps: int, min_improvement: float) -> bool:
+    """True when the best smoothed score of the last `window_steps` agent steps is no more than
+    `min_improvement` (relative) above the best one before that window (Fig. 3.2a, detected instead of by eye)."""
+    if not history or history[-1][0] - history[0][0] < window_steps:
+        return False
+    window_start = history[-1][0] - window_steps
+    before = max(score for step, score in history if step <= window_start)
+    recent = max(score for step, score in history if step > window_start)
+    return recent <= before + min_improvement * abs(before)
+
+
+def sha256_of(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+# ----- run bookkeeping ----------------------------------------------------------------------------------------------
+class StopFlag:
+    """First Ctrl-C (or SIGTERM, e.g. SLURM preemption) stops after the current update and writes latest.pt;
+    a second one aborts at once (the last periodic latest.pt stays usable)."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nstop requested: finishing this update and writing latest.pt (Ctrl-C again to abort)",
+              file=sys.stderr, flush=True)
+
+    def restore(self):
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+
+class MetricsLog:
+    """metrics.jsonl for scripts and tests, and the same records in wandb (x axis: global_step)."""
+
+    def __init__(self, path: Path, wandb_run):
+        self.file = open(path, "a", buffering=1)
+        self.wandb_run = wandb_run
+
+    def log(self, global_step: int, metrics: dict) -> None:
+        self.file.write(json.dumps({"global_step": global_step, **metrics}) + "\n")
+        if self.wandb_run is not None:
+            self.wandb_run.log({"global_step": global_step, **metrics})
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def format_duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    hours, rest = divmod(int(seconds), 3600)
+    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
+
+
+def env_states_to_checkpoint(states: list[dict]) -> list[dict]:
+    # checkpoints load with weights_only=True: numpy arrays travel as tensors
+    return [{k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
+             for k, v in s.items()} for s in states]
+
+
+def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
+    return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in s.items()} for s in states]
+
+
+# ----- training -----------------------------------------------------------------------------------------------------
+def train(args: Args) -> dict:
+    resume_ckpt = None
+    if args.resume:  # everything but the path comes from the interrupted run's checkpoint
+        resume_ckpt = load_checkpoint(args.resume)
+        args = Args(**{**resume_ckpt["args"], "resume": args.resume})
+
+    # ---- stage inputs: the parent checkpoint and the Memento buffer must agree with each other and the env id
+    parent = load_checkpoint(args.init_checkpoint) if args.init_checkpoint and resume_ckpt is None else None
+    if parent is not None and "env" not in parent:
+        raise SystemExit(f"error: {args.init_checkpoint}: field 'env' missing, expected the game it was trained on")
+    source_env = resume_ckpt["env"] if resume_ckpt is not None else parent["env"] if parent is not None else None
+    env_id = args.env_id or (source_env["env_id"] if source_env else "BreakoutNoFrameskip-v4")
+    if source_env is not None and source_env["env_id"] != env_id:
+        raise SystemExit(f"error: {args.resume or args.init_checkpoint}: field 'env.env_id' is "
+                         f"{source_env['env_id']}, expected {env_id} (--env-id)")
+    buffer_sha256 = None
+    if args.memento_buffer:
+        if source_env is None:
+            raise SystemExit("error: --memento-buffer needs --init-checkpoint (the column whose buffer it is)")
+        MementoBuffer.load(args.memento_buffer, expect_env_info=source_env)  # one-line BufferError if not
+        buffer_sha256 = sha256_of(args.memento_buffer)
+    elif not args.add_column and args.init_checkpoint is None:
+        raise SystemExit("error: --no-add-column needs --init-checkpoint")
+    mode = ("base" if not args.init_checkpoint else "continued_base" if not args.memento_buffer
+            else "memento_pnn" if args.add_column else "memento")
+
+    # ---- seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # ---- environments (memento_env.py: deepmind stack, or a Memento env when a buffer is given)
+    envs = make_vector_env(env_id, args.num_envs, args.seed, memento_buffer=args.memento_buffer,
+                           episodic_life=True, clip_rewards=args.clip_rewards,
+                           max_episode_frames=args.max_episode_frames)
+    try:
+        if source_env is not None:
+            check_same_game(source_env, envs.env_info, where=args.resume or args.init_checkpoint)
+        obs_shape = envs.single_observation_space.shape
+        num_actions = int(envs.single_action_space.n)
+
+        # ---- model: new, continued, or extended by one column (earlier columns frozen by add_column)
+        if resume_ckpt is not None:
+            model = PNN.from_checkpoint(resume_ckpt, expect={"obs_shape": obs_shape, "num_actions": num_actions})
+        elif parent is not None:
+            model = PNN.from_checkpoint(parent, expect={"obs_shape": obs_shape, "num_actions": num_actions})
+            if mode == "memento_pnn":
+                model.add_column(seed=args.seed)
+        else:
+            model = PNN(obs_shape, num_actions, 1, args.alpha_init, args.mlp_hidden, seed=args.seed)
+        model = model.to(device)
+        parent_columns = [{k: v.clone() for k, v in c.state_dict().items()} for c in model.columns[:-1]]
+        # only the trainable (last) column is optimised; built after add_column so it holds the new column
+        optimizer = torch.optim.Adam(model.trainable_parameters(), lr=args.learning_rate, eps=1e-5)
+        column = model.num_columns  # 1-based number of the trained column
+
+        lineage = {"mode": mode, "parent_checkpoint": args.init_checkpoint,
+                   "parent_checkpoint_sha256": sha256_of(args.init_checkpoint) if parent else None,
+                   "memento_buffer": args.memento_buffer, "memento_buffer_sha256": buffer_sha256,
+                   "parent_lineage": parent.get("lineage") if parent else None}
+
+        # ---- run folder, state, wandb
+        state = {"global_step": 0, "update": 0, "kl_coeff": args.kl_coeff, "best_score": -math.inf,
+                 "best_update": None, "plateau_step": None, "recent_scores": [], "score_history": [],
+                 "wandb_id": None}
+        if resume_ckpt is not None:
+            run_dir = Path(args.resume).parent
+            optimizer.load_state_dict(resume_ckpt["optimizer"])
+            state.update(resume_ckpt["train_state"])
+            lineage = resume_ckpt["lineage"]
+            torch.set_rng_state(resume_ckpt["rng"]["torch"])
+        else:
+            run_name = f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+            run_dir = Path("runs") / run_name
+            run_dir.mkdir(parents=True, exist_ok=False)
+            (run_dir / "args.json").write_text(json.dumps(asdict(args), indent=2))
+        import wandb
+
+        wandb_run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, name=run_dir.name,
+                               dir=str(run_dir), mode=args.wandb_mode, id=state["wandb_id"], resume="allow",
+                               config={**asdict(args), "mode": mode, "column": column, "lineage": lineage,
+                                       "env_info": envs.env_info}, settings=wandb.Settings(quiet=True))
+        state["wandb_id"] = wandb_run.id
+        wandb_run.define_metric("global_step")
+        wandb_run.define_metric("*", step_metric="global_step")
+        metrics = MetricsLog(run_dir / "metrics.jsonl", wandb_run)
+
+        # ---- rollout storage
+        obs_dtype = torch.uint8 if len(obs_shape) == 3 else torch.float32
+        obs = torch.zeros((args.num_steps, args.num_envs, *obs_shape), dtype=obs_dtype, device=device)
+        actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
+        old_logits = torch.zeros((args.num_steps, args.num_envs, num_actions), device=device)
+        logprobs, rewards, dones, values = (torch.zeros((args.num_steps, args.num_envs), device=device)
+                                            for _ in range(4))
+
+        if resume_ckpt is not None and resume_ckpt.get("env_states"):
+            # the games continue exactly where the interrupted run left them
+            next_obs_np = envs.restore_states(list(range(args.num_envs)),
+                                              env_states_from_checkpoint(resume_ckpt["env_states"]))
+        else:
+            next_obs_np, _ = envs.reset(seed=args.seed)
+        next_obs = torch.as_tensor(next_obs_np, device=device).clone()
+        next_done = torch.zeros(args.num_envs, device=device)
+        recent_scores = collections.deque(state["recent_scores"], maxlen=args.score_window_episodes)
+        num_updates = args.total_timesteps // args.batch_size
+
+        def save(name: str) -> None:
+            state["recent_scores"] = list(recent_scores)
+            env_states = None
+            if name == "latest.pt" and hasattr(envs, "clone_states"):
+                try:
+                    env_states = env_states_to_checkpoint(envs.clone_states(list(range(args.num_envs))))
+                except Exception as e:  # e.g. workers gone after a crash: still write the model
+                    print(f"warning: env states not saved ({e}); a resume starts new games", file=sys.stderr)
+            save_checkpoint(run_dir / name, model, env=envs.env_info, column=column, mode=mode, args=asdict(args),
+                            optimizer=optimizer.state_dict(), kl_coeff=state["kl_coeff"],
+                            global_step=state["global_step"], update=state["update"], train_state=dict(state),
+                            rng={"torch": torch.get_rng_state()}, lineage=lineage, env_states=env_states)
+
+        print(f"{mode} | {env_id} | column {column}/{model.num_columns} | {num_updates} updates of "
+              f"{args.batch_size} steps | run dir {run_dir}", flush=True)
+        stop = StopFlag()
+        start_time, start_step = time.time(), state["global_step"]
+        last_losses: dict = {}
+        try:
+            while state["update"] < num_updates and not stop.requested:
+                state["update"] += 1
+                update_start = time.time()
+                if args.anneal_lr:
+                    optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (state["update"] - 1) / num_updates)
+
+                # ---- rollout: num_steps agent steps in each env with the trained column
+                model.eval()
+                for step in range(args.num_steps):
+                    obs[step] = next_obs
+                    with torch.no_grad():
+                        logits, value = model(next_obs)
+                        action = torch.distributions.Categorical(logits=logits).sample()
+                    actions[step], values[step], old_logits[step] = action, value, logits
+                    logprobs[step] = torch.log_softmax(logits, -1).gather(1, action[:, None]).squeeze(1)
+                    next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
+                    state["global_step"] += args.num_envs
+                    next_obs = torch.as_tensor(next_obs_np, device=device).clone()
+                    rewards[step] = torch.as_tensor(reward, device=device, dtype=torch.float32)
+                    dones[step] = torch.as_tensor(np.logical_or(terminated, truncated), device=device,
+                                                  dtype=torch.float32)
+                    if "episode" in infos:
+                        episode = infos["episode"]
+                        for i in np.flatnonzero(infos["_episode"]):
+                            recent_scores.append(float(episode["score"][i]))
+                            metrics.log(state["global_step"], {
+                                "charts/episodic_return": float(episode["r"][i]),
+                                "charts/game_score": float(episode["score"][i]),
+                                "charts/episodic_length": int(episode["l"][i])})
+
+                # ---- GAE (the frame-cap truncation is treated as an episode end, as in CleanRL)
+                with torch.no_grad():
+                    next_value = model(next_obs)[1]
+                advantages, returns = compute_gae(rewards, values, dones, next_value, args.gamma, args.gae_lambda)
+
+                # ---- PPO update of the trainable column
+                b_obs = obs.reshape(-1, *obs_shape)
+                b_actions, b_logprobs = actions.reshape(-1), logprobs.reshape(-1)
+                b_old_logits = old_logits.reshape(-1, num_actions)
+                b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
+                if args.norm_adv:  # RLlib standardises over the whole train batch
+                    b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + 1e-8)
+                # frozen columns are fixed: compute their activations once per batch, reuse them in every epoch
+                b_laterals = None
+                if model.num_columns > 1:
+                    chunks = [model.lateral_inputs(b_obs[i:i + args.minibatch_size])
+                              for i in range(0, args.batch_size, args.minibatch_size)]
+                    b_laterals = [torch.cat([c[layer] for c in chunks], dim=1) for layer in range(len(chunks[0]))]
+
+                model.train()
+                for epoch in range(args.update_epochs):
+                    epoch_kls, epoch_stats = [], collections.defaultdict(list)
+                    for mb in torch.randperm(args.batch_size, device=device).split(args.minibatch_size):
+                        laterals = [h[:, mb] for h in b_laterals] if b_laterals is not None else None
+                        logits, new_value = model(b_obs[mb], laterals=laterals)
+                        new_logp_all = torch.log_softmax(logits, -1)
+                        new_logprob = new_logp_all.gather(1, b_actions[mb, None]).squeeze(1)
+                        entropy = -(new_logp_all.exp() * new_logp_all).sum(-1)
+                        logratio = new_logprob - b_logprobs[mb]
+                        ratio = logratio.exp()
+                        old_logp_all = torch.log_softmax(b_old_logits[mb], -1)
+                        kl = (old_logp_all.exp() * (old_logp_all - new_logp_all)).sum(-1)  # KL(old || new), exact
+
+                        mb_adv = b_advantages[mb]
+                        pg_loss = -torch.min(mb_adv * ratio,
+                                             mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+                        # RLlib (Ray 1.x) value clipping: the new value may move at most vf_clip from the old one
+                        v_clipped = b_values[mb] + (new_value - b_values[mb]).clamp(-args.vf_clip, args.vf_clip)
+                        v_loss = torch.max((new_value - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
+                        # eq. 2.31 with the clipped surrogate: RLlib's PPO loss
+                        loss = (pg_loss + state["kl_coeff"] * kl.mean() + args.vf_coef * v_loss
+                                - args.ent_coef * entropy.mean())
+
+                        optimizer.zero_grad()
+                        loss.backward()
+                        if args.max_grad_norm is not None:
+                            torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), args.max_grad_norm)
+                        optimizer.step()
+
+                        with torch.no_grad():
+                            epoch_kls.append(kl.mean().item())
+                            epoch_stats["policy_loss"].append(pg_loss.item())
+                            epoch_stats["value_loss"].append(v_loss.item())
+                            epoch_stats["entropy"].append(entropy.mean().item())
+                            epoch_stats["approx_kl"].append(((ratio - 1) - logratio).mean().item())
+                            epoch_stats["clipfrac"].append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+                            epoch_stats["loss"].append(loss.item())
+
+                # eq. 2.32 on the mean KL of the last epoch (RLlib's sampled KL)
+                measured_kl = float(np.mean(epoch_kls))
+                kl_coeff_used = state["kl_coeff"]
+                state["kl_coeff"] = adapt_kl_coeff(state["kl_coeff"], measured_kl, args.kl_target)
+
+                # ---- logging, best checkpoint, plateau
+                y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+                var_y = np.var(y_true)
+                explained_var = float("nan") if var_y == 0 else float(1 - np.var(y_true - y_pred) / var_y)
+                sps = int((state["global_step"] - start_step) / (time.time() - start_time))
+                last_losses = {f"losses/{k}": float(np.mean(v)) for k, v in epoch_stats.items()}
+                update_metrics = {**last_losses, "losses/explained_variance": explained_var,
+                                  "ppo/kl": measured_kl, "ppo/kl_coeff": kl_coeff_used,
+                                  "charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
+                                  "pnn/column": column, "perf/update_seconds": time.time() - update_start}
+                for name, p in model.columns[-1].named_parameters():
+                    if name.endswith("alpha"):
+                        for t, a in enumerate(p.detach().cpu().tolist()):
+                            update_metrics[f"pnn/alpha/{name[:-len('.alpha')]}/from_column_{t + 1}"] = a
+                smoothed = float(np.mean(recent_scores)) if recent_scores else None
+                if smoothed is not None:
+                    update_metrics["charts/smoothed_game_score"] = smoothed
+                    state["score_history"].append((state["global_step"], smoothed))
+                    if smoothed > state["best_score"]:  # strict: best.pt is the EARLIEST update at the max (Fig. 3.2a)
+                        state["best_score"], state["best_update"] = smoothed, state["update"]
+                        save("best.pt")
+                    if state["plateau_step"] is None and plateau_reached(
+                            state["score_history"], args.plateau_window_steps, args.plateau_min_improvement):
+                        state["plateau_step"] = state["global_step"]
+                        update_metrics["plateau/plateau_step"] = state["plateau_step"]
+                        print(f"plateau detected at step {state['plateau_step']:,}: smoothed game score "
+                              f"{smoothed:.1f}, best {state['best_score']:.1f} (update {state['best_update']})",
+                              flush=True)
+                        if args.stop_on_plateau:
+                            stop.requested = True
+                metrics.log(state["global_step"], update_metrics)
+                if state["update"] % args.save_every_updates == 0:
+                    save("latest.pt")
+
+                eta = (num_updates - state["update"]) * (time.time() - update_start)
+                print(f"update {state['update']}/{num_updates} | step {state['global_step']:,} | score "
+                      f"{'-' if smoothed is None else f'{smoothed:.1f}'} ({len(recent_scores)} ep) | SPS {sps} | "
+                      f"kl {measured_kl:.4f} beta {kl_coeff_used:.3g} | ETA {format_duration(eta)}", flush=True)
+        finally:
+            stop.restore()
+            save("latest.pt")  # at exit, Ctrl-C included: the next run can --resume from it
+            metrics.close()
+            wandb_run.finish()
+
+        frozen_unchanged = all(
+            all(torch.equal(v, parent_columns[c][k]) for k, v in model.columns[c].state_dict().items())
+            for c in range(len(parent_columns)))
+        summary = {"run_dir": str(run_dir), "mode": mode, "column": column, "global_step": state["global_step"],
+                   "updates": state["update"], "best_score": state["best_score"], "best_update": state["best_update"],
+                   "plateau_step": state["plateau_step"], "frozen_columns_unchanged": frozen_unchanged,
+                   "interrupted": stop.requested and state["update"] < num_updates, **last_losses}
+        print(f"\ndone: {mode}, column {column} of {env_id}, {state['global_step']:,} agent steps in "
+              f"{format_duration(time.time() - start_time)}; best smoothed game score "
+              f"{state['best_score']:.1f} at update {state['best_update']} -> {run_dir / 'best.pt'}; "
+              f"latest -> {run_dir / 'latest.pt'}" + ("" if frozen_unchanged else " (WARNING: frozen columns changed)"),
+              flush=True)
+        return summary
+    finally:
+        envs.close()
+
+
+if __name__ == "__main__":
+    try:
+        train(tyro.cli(Args))
+    except ValueError as e:  # one-line errors from checkpoint / buffer / env validation
+        raise SystemExit(f"error: {e}")

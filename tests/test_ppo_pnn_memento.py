@@ -1,0 +1,150 @@
+"""ppo_pnn_memento.py on real ROMs: the four modes, refusal of mismatched inputs, resume, and PPO learning."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from memento_env import MementoBuffer, make_vector_env
+from pnn import PNN, load_checkpoint
+from ppo_pnn_memento import Args, train
+
+ROOT = Path(__file__).resolve().parents[1]
+GAME = "BreakoutNoFrameskip-v4"
+# tiny Atari budget: 2 updates of 2 envs x 32 steps, games capped at 600 frames so that some end
+TINY = dict(env_id=GAME, num_envs=2, num_steps=32, num_minibatches=2, update_epochs=2, total_timesteps=128,
+            max_episode_frames=600, wandb_mode="disabled", save_every_updates=1)
+
+
+@pytest.fixture(autouse=True)
+def in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # runs/ lands in the test's folder, as in a user's working directory
+
+
+def random_play_buffer(path, env_id=GAME, num_states=4, steps=40, seed=3):
+    """A Memento buffer of mid-game states reached by random play."""
+    envs = make_vector_env(env_id, num_states, seed=seed)
+    try:
+        envs.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        for _ in range(steps):
+            envs.step(rng.integers(0, envs.single_action_space.n, num_states))
+        states = envs.clone_states(list(range(num_states)))
+        MementoBuffer.from_states(states, [s["episode_return"] for s in states], envs.env_info,
+                                  {"source": "test random play"}).save(path)
+    finally:
+        envs.close()
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory):
+    cwd = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("base"))
+    try:
+        summary = train(Args(**TINY, exp_name="base"))
+        return {**summary, "run_dir": str(Path(summary["run_dir"]).resolve())}
+    finally:
+        os.chdir(cwd)
+
+
+def test_base_run_writes_checkpoints_metrics_and_args(base_run):
+    run_dir = Path(base_run["run_dir"])
+    assert base_run["mode"] == "base" and base_run["global_step"] == 128 and base_run["updates"] == 2
+    ckpt = load_checkpoint(run_dir / "latest.pt")
+    assert ckpt["column"] == 1 and ckpt["global_step"] == 128 and ckpt["update"] == 2
+    assert ckpt["env"]["env_id"] == GAME and ckpt["model"]["architecture"]["num_columns"] == 1
+    assert {"optimizer", "kl_coeff", "rng", "lineage", "args", "env_states"} <= ckpt.keys()
+    assert len(ckpt["env_states"]) == 2
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    updates = [r for r in records if "losses/policy_loss" in r]
+    assert len(updates) == 2 and [r["global_step"] for r in updates] == [64, 128]
+    for key in ("losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
+                "losses/explained_variance", "ppo/kl_coeff", "charts/SPS", "pnn/column"):
+        assert key in updates[0]
+    assert json.loads((run_dir / "args.json").read_text())["num_envs"] == 2
+
+
+def test_memento_pnn_adds_a_column_and_keeps_the_parent_bit_identical(base_run):
+    buffer = random_play_buffer("buffer.npz")
+    parent = load_checkpoint(Path(base_run["run_dir"]) / "latest.pt")
+    summary = train(Args(**TINY, exp_name="mpnn", init_checkpoint=f"{base_run['run_dir']}/latest.pt",
+                         memento_buffer=buffer))
+    assert summary["mode"] == "memento_pnn" and summary["column"] == 2 and summary["frozen_columns_unchanged"]
+    ckpt = load_checkpoint(Path(summary["run_dir"]) / "latest.pt")
+    model = PNN.from_checkpoint(ckpt)
+    assert model.num_columns == 2 and ckpt["column"] == 2
+    for k, v in model.columns[0].state_dict().items():
+        assert torch.equal(v, parent["model"]["state_dict"][f"columns.0.{k}"]), k
+    # the new column was trained: it differs from a fresh column with the same seed
+    fresh = PNN.from_checkpoint(parent)
+    fresh.add_column(seed=1)
+    assert not all(torch.equal(v, fresh.columns[1].state_dict()[k]) for k, v in model.columns[1].state_dict().items())
+    assert ckpt["lineage"]["mode"] == "memento_pnn" and len(ckpt["lineage"]["memento_buffer_sha256"]) == 64
+    records = [json.loads(line) for line in (Path(summary["run_dir"]) / "metrics.jsonl").read_text().splitlines()]
+    assert any(k.startswith("pnn/alpha/") for k in records[-1])
+
+
+def test_memento_agent_and_continued_base_keep_one_column(base_run):
+    buffer = random_play_buffer("buffer.npz")
+    memento = train(Args(**TINY, exp_name="memento", init_checkpoint=f"{base_run['run_dir']}/latest.pt",
+                         memento_buffer=buffer, add_column=False))
+    continued = train(Args(**TINY, exp_name="cont", init_checkpoint=f"{base_run['run_dir']}/latest.pt"))
+    parent = load_checkpoint(Path(base_run["run_dir"]) / "latest.pt")["model"]["state_dict"]
+    for summary, mode in ((memento, "memento"), (continued, "continued_base")):
+        ckpt = load_checkpoint(Path(summary["run_dir"]) / "latest.pt")
+        assert summary["mode"] == mode and ckpt["model"]["architecture"]["num_columns"] == 1
+        state = ckpt["model"]["state_dict"]
+        assert not all(torch.equal(state[k], parent[k]) for k in parent)  # the one column kept training
+        assert ckpt["lineage"]["parent_checkpoint"].endswith("latest.pt")
+
+
+def run_script(*flags):
+    return subprocess.run([sys.executable, str(ROOT / "ppo_pnn_memento.py"), *flags], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_mismatched_checkpoint_and_buffer_are_refused_before_any_step(base_run):
+    pong_buffer = random_play_buffer("pong.npz", env_id="PongNoFrameskip-v4", num_states=2, steps=5)
+    result = run_script("--init-checkpoint", f"{base_run['run_dir']}/latest.pt", "--memento-buffer", pong_buffer,
+                        "--wandb-mode", "disabled", "--num-envs", "2")
+    assert result.returncode != 0
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and "pong.npz" in last and "env_id" in last
+    assert not Path("runs").exists()  # refused before a run folder (or any step) was made
+    result = run_script("--init-checkpoint", f"{base_run['run_dir']}/latest.pt", "--env-id", "PongNoFrameskip-v4",
+                        "--wandb-mode", "disabled")
+    assert result.returncode != 0 and "env.env_id" in result.stderr.strip().splitlines()[-1]
+
+
+def test_resume_reproduces_the_next_update(base_run, tmp_path):
+    # uninterrupted: 3 updates; interrupted: stop after 2 (the base run), resume for the 3rd
+    cfg = {**TINY, "total_timesteps": 192, "exp_name": "full"}
+    full = train(Args(**cfg))
+    # resume the 2-update base run after raising its budget to 3 updates
+    ckpt_path = Path(base_run["run_dir"]) / "latest.pt"
+    ckpt = torch.load(ckpt_path, weights_only=True)
+    ckpt["args"]["total_timesteps"] = 192
+    resumable = tmp_path / "resume_from" / "latest.pt"
+    resumable.parent.mkdir()
+    torch.save(ckpt, resumable)
+    resumed = train(Args(resume=str(resumable)))
+    assert resumed["global_step"] == full["global_step"] == 192
+    for key in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl"):
+        assert resumed[key] == pytest.approx(full[key], rel=1e-6, abs=1e-9), key
+
+
+def test_ppo_learns_cartpole():
+    summary = train(Args(env_id="CartPole-v1", num_envs=8, num_steps=128, num_minibatches=4, update_epochs=10,
+                         total_timesteps=98_304, learning_rate=2.5e-3, anneal_lr=True, clip_coef=0.2,
+                         kl_coeff=0.0, ent_coef=0.0, vf_coef=0.5, vf_clip=10.0, max_grad_norm=0.5,
+                         clip_rewards=False, score_window_episodes=20, wandb_mode="disabled", seed=1))
+    assert summary["global_step"] <= 100_000
+    records = [json.loads(line) for line in (Path(summary["run_dir"]) / "metrics.jsonl").read_text().splitlines()]
+    returns = [r["charts/episodic_return"] for r in records if "charts/episodic_return" in r]
+    assert np.mean(returns[-20:]) >= 400, np.mean(returns[-20:])

@@ -38,6 +38,8 @@ from pnn import PNN, load_checkpoint, save_checkpoint
 class Args:
     exp_name: str = Path(__file__).stem
     """the name of this experiment (part of the run name)"""
+    run_name: str | None = None
+    """the run folder runs/<run_name> (default: {env_id}__{exp_name}__{seed}__{unix time}, as CleanRL)"""
     seed: int = 1
     """seed of the experiment (torch, envs, new column initialisation)"""
     torch_deterministic: bool = True
@@ -303,9 +305,12 @@ def train(args: Args) -> dict:
             lineage = resume_ckpt["lineage"]
             torch.set_rng_state(resume_ckpt["rng"]["torch"])
         else:
-            run_name = f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+            run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
             run_dir = Path("runs") / run_name
-            run_dir.mkdir(parents=True, exist_ok=False)
+            if run_dir.exists():
+                raise SystemExit(f"error: {run_dir}: run folder exists already (--resume {run_dir}/latest.pt "
+                                 f"continues it; --run-name picks another)")
+            run_dir.mkdir(parents=True)
             (run_dir / "args.json").write_text(json.dumps(asdict(args), indent=2))
         import wandb
 

@@ -122,21 +122,24 @@ def test_mismatched_checkpoint_and_buffer_are_refused_before_any_step(base_run):
     assert result.returncode != 0 and "env.env_id" in result.stderr.strip().splitlines()[-1]
 
 
-def test_resume_reproduces_the_next_update(base_run, tmp_path):
-    # uninterrupted: 3 updates; interrupted: stop after 2 (the base run), resume for the 3rd
-    cfg = {**TINY, "total_timesteps": 192, "exp_name": "full"}
-    full = train(Args(**cfg))
-    # resume the 2-update base run after raising its budget to 3 updates
-    ckpt_path = Path(base_run["run_dir"]) / "latest.pt"
-    ckpt = torch.load(ckpt_path, weights_only=True)
+def test_resume_reproduces_the_next_update(tmp_path):
+    # games capped at 300 frames, so the resumed (3rd) update contains real resets that draw seeded no-ops
+    cfg = {**TINY, "max_episode_frames": 300}
+    del cfg["total_timesteps"]
+    full = train(Args(**cfg, total_timesteps=192, exp_name="full"))
+    records = [json.loads(line) for line in (Path(full["run_dir"]) / "metrics.jsonl").read_text().splitlines()]
+    assert any("charts/game_score" in r and r["global_step"] > 128 for r in records)
+    interrupted = train(Args(**cfg, total_timesteps=128, exp_name="interrupted"))
+    # raise the interrupted run's budget to 3 updates, as a user would after a crash, and resume it
+    latest = Path(interrupted["run_dir"]) / "latest.pt"
+    ckpt = torch.load(latest, weights_only=True)
     ckpt["args"]["total_timesteps"] = 192
-    resumable = tmp_path / "resume_from" / "latest.pt"
-    resumable.parent.mkdir()
-    torch.save(ckpt, resumable)
-    resumed = train(Args(resume=str(resumable)))
+    torch.save(ckpt, latest)
+    resumed = train(Args(resume=str(latest)))
+    assert resumed["run_dir"] == interrupted["run_dir"]
     assert resumed["global_step"] == full["global_step"] == 192
-    for key in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl"):
-        assert resumed[key] == pytest.approx(full[key], rel=1e-6, abs=1e-9), key
+    for key in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/loss"):
+        assert resumed[key] == full[key], key
 
 
 def test_ppo_learns_cartpole():

@@ -1,0 +1,1038 @@
+"""memento_env.py — Atari environments (deepmind stack), the Memento environment and the Memento buffer file.
+
+Everything that touches the emulator lives here, so a column trained in stage 1 sees exactly the observations it
+sees in stages 2 and 3 (thesis Sec. 3.2.2, 4.1.2). This module must not import torch: its worker processes stay
+small (they import numpy, cv2, gymnasium and ale_py only).
+
+Atari ids (`*NoFrameskip-v4`) run in worker processes that each drive several `ale_py.ALEInterface`s and write
+observations straight into shared memory; the parent sends commands over pipes. Non-Atari ids with 1-D
+observations (CartPole-v1) get a plain in-process vector env with the same step/info contract.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import json
+import multiprocessing as mp
+import os
+import re
+import sys
+import tempfile
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+import ale_py
+from ale_py import roms
+
+FORMAT_VERSION = 1  # Memento buffer file format
+SCREEN_SIZE = 84  # WarpFrame
+FRAME_STACK = 4  # FrameStack
+_ATARI_SUFFIX = "NoFrameskip-v4"
+_HERE = os.path.dirname(os.path.abspath(__file__))
+ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)  # no banner per emulator
+
+
+class EnvError(ValueError):
+    """Bad env id / unsupported request (one line)."""
+
+
+class WorkerError(RuntimeError):
+    """A worker process failed; the message is one line."""
+
+
+class IncompatibleError(ValueError):
+    """Two env_info dicts (checkpoint, buffer, env) describe different games or preprocessing."""
+
+
+class BufferError(ValueError):  # noqa: A001 - name fixed by the contract
+    """A Memento buffer file is missing, corrupt or does not match (one line naming file and field)."""
+
+
+class BufferIncompatibleError(BufferError, IncompatibleError):
+    """A readable buffer made for another game / action count / preprocessing."""
+
+
+class RestoreFidelityError(ValueError):
+    """Restored emulator states of this ROM do not replay identically across emulator instances."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Atari game description
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AtariSpec:
+    env_id: str
+    rom: str
+    rom_path: str
+    action_meanings: tuple[str, ...]
+    fire_reset: bool  # SB3 FireResetEnv condition: meanings[1] == "FIRE" and >= 3 actions
+
+    @property
+    def num_actions(self) -> int:
+        return len(self.action_meanings)
+
+
+def is_atari_id(env_id: str) -> bool:
+    return isinstance(env_id, str) and env_id.endswith(_ATARI_SUFFIX) and len(env_id) > len(_ATARI_SUFFIX)
+
+
+def rom_name(env_id: str) -> str:
+    """'BreakoutNoFrameskip-v4' -> 'breakout', 'MontezumaRevengeNoFrameskip-v4' -> 'montezuma_revenge'."""
+    camel = env_id[: -len(_ATARI_SUFFIX)]
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", camel).lower()
+
+
+def _new_ale(rom_path: str, ale_seed: int) -> ale_py.ALEInterface:
+    ale = ale_py.ALEInterface()
+    ale.setLoggerMode(ale_py.LoggerMode.Error)
+    ale.setFloat("repeat_action_probability", 0.0)  # v4 semantics: no sticky actions
+    ale.setInt("frame_skip", 1)  # we skip (and max-pool) ourselves
+    ale.setInt("random_seed", int(ale_seed) % (2**31 - 1))
+    ale.loadROM(rom_path)  # the seed only takes effect at loadROM
+    return ale
+
+
+def atari_spec(env_id: str) -> AtariSpec:
+    if not is_atari_id(env_id):
+        raise EnvError(f"env id {env_id!r}: expected an ale-py '<Game>{_ATARI_SUFFIX}' id")
+    rom = rom_name(env_id)
+    if rom not in roms.get_all_rom_ids():
+        raise EnvError(f"env id {env_id!r}: no ale-py ROM named {rom!r} (expected e.g. 'BreakoutNoFrameskip-v4')")
+    rom_path = str(roms.get_rom_path(rom))
+    ale = _new_ale(rom_path, 0)
+    meanings = tuple(a.name for a in ale.getMinimalActionSet())
+    fire = len(meanings) >= 3 and meanings[1] == "FIRE"
+    return AtariSpec(env_id=env_id, rom=rom, rom_path=rom_path, action_meanings=meanings, fire_reset=fire)
+
+
+def atari_env_info(spec: AtariSpec, frame_skip: int = 4, noop_max: int = 30) -> dict:
+    """Json-able description; `preprocessing` holds only observation/action-affecting settings."""
+    return {
+        "env_id": spec.env_id,
+        "rom": spec.rom,
+        "ale_py_version": ale_py.__version__,
+        "num_actions": spec.num_actions,
+        "action_meanings": list(spec.action_meanings),
+        "preprocessing": {
+            "frame_skip": int(frame_skip),
+            "noop_max": int(noop_max),
+            "screen_size": SCREEN_SIZE,
+            "frame_stack": FRAME_STACK,
+            "grayscale": True,
+            "max_pool": True,
+            "resize_interpolation": "INTER_AREA",
+            "repeat_action_probability": 0.0,
+            "full_action_space": False,
+            "fire_reset": bool(spec.fire_reset),
+        },
+    }
+
+
+def check_same_game(expected: dict, found: dict, where: str) -> None:
+    """Raise IncompatibleError naming `where` and the first mismatching field of env_id/num_actions/preprocessing."""
+    for key in ("env_id", "num_actions"):
+        if expected.get(key) != found.get(key):
+            raise IncompatibleError(f"{where}: field '{key}' is {found.get(key)!r}, expected {expected.get(key)!r}")
+    exp_p, got_p = expected.get("preprocessing") or {}, found.get("preprocessing") or {}
+    for key in sorted(set(exp_p) | set(got_p)):
+        if exp_p.get(key) != got_p.get(key):
+            raise IncompatibleError(
+                f"{where}: field 'preprocessing.{key}' is {got_p.get(key)!r}, expected {exp_p.get(key)!r}"
+            )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Worker side: a block of emulators writing into shared arrays
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Config:
+    rom_path: str
+    fire_reset: bool
+    frame_skip: int
+    noop_max: int
+    episodic_life: bool
+    max_episode_frames: int
+    seed: int
+
+
+class _Game:
+    """One emulator plus its episode bookkeeping (an episode = a whole game, all lives)."""
+
+    __slots__ = ("ale", "actions", "noop_rng", "memento_rng", "lives", "episode_return", "start_game_score",
+                 "agent_step", "frame")
+
+    def __init__(self, rom_path: str, seed: int, env_index: int):
+        # per-env streams from (seed, env index): ALE seed, no-op counts, Memento start-state sampling
+        ss_ale, ss_noop, ss_mem = np.random.SeedSequence([int(seed), int(env_index)]).spawn(3)
+        self.ale = _new_ale(rom_path, int(ss_ale.generate_state(1)[0]))
+        self.actions = self.ale.getMinimalActionSet()
+        self.noop_rng = np.random.Generator(np.random.PCG64(ss_noop))
+        self.memento_rng = np.random.Generator(np.random.PCG64(ss_mem))
+        self.lives = self.ale.lives()
+        self.episode_return = 0.0
+        self.start_game_score = 0.0
+        self.agent_step = 0
+        self.frame = 0
+
+
+class _Block:
+    """Envs [lo, hi) of the vector env; views into the shared arrays; runs in a worker (or in-process)."""
+
+    def __init__(self, lo: int, hi: int, cfg: _Config, shared: dict, memento: dict | None):
+        self.lo, self.hi, self.cfg = lo, hi, cfg
+        self.sh = _views(shared)
+        self.memento = memento
+        if memento is not None:
+            self.m_obs = np.frombuffer(memento["observations"], np.uint8).reshape(-1, FRAME_STACK, SCREEN_SIZE,
+                                                                                  SCREEN_SIZE)
+            self.m_states = np.frombuffer(memento["ale_states"], np.uint8).reshape(len(self.m_obs), -1)
+        h, w = 210, 160
+        self.fb0 = np.zeros((h, w), np.uint8)  # second-to-last frame of a skip
+        self.fb1 = np.zeros((h, w), np.uint8)  # last frame of a skip
+        self.seed(cfg.seed)
+
+    def seed(self, seed: int) -> None:
+        self.games = [_Game(self.cfg.rom_path, seed, i) for i in range(self.lo, self.hi)]
+        h, w = self.games[0].ale.getScreenDims()
+        if self.fb0.shape != (h, w):
+            self.fb0, self.fb1 = np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)
+
+    # -- primitive pieces of the deepmind stack -------------------------------------------------------------
+    def _skip(self, g: _Game, action: int) -> tuple[float, int]:
+        """MaxAndSkip: repeat `action` frame_skip frames, sum raw rewards; screen max of last two in self.fb0."""
+        ale, act, skip = g.ale, g.actions[action], self.cfg.frame_skip
+        reward, frames, fb0 = 0.0, 0, self.fb0
+        for f in range(skip):
+            reward += ale.act(act)
+            frames += 1
+            if f == skip - 2:
+                ale.getScreenGrayscale(fb0)
+            if ale.game_over():  # SB3 MaxAndSkip stops at a game end
+                break
+        ale.getScreenGrayscale(self.fb1)
+        if skip >= 2:
+            np.maximum(fb0, self.fb1, out=fb0)
+        else:
+            fb0[...] = self.fb1
+        g.frame += frames
+        return reward, frames
+
+    def _push(self, i: int) -> None:
+        """WarpFrame (84x84 INTER_AREA of the max-pooled gray frame) + FrameStack roll, in shared memory."""
+        stack = self.sh["obs"][i]
+        stack[:-1] = stack[1:]
+        cv2.resize(self.fb0, (SCREEN_SIZE, SCREEN_SIZE), dst=stack[-1], interpolation=cv2.INTER_AREA)
+
+    def _fill(self, i: int, frame: np.ndarray) -> None:
+        """Reset frame repeated over the stack (gym FrameStack semantics)."""
+        stack = self.sh["obs"][i]
+        cv2.resize(frame, (SCREEN_SIZE, SCREEN_SIZE), dst=stack[-1], interpolation=cv2.INTER_AREA)
+        stack[:-1] = stack[-1]
+
+    def _fire(self, g: _Game) -> bool:
+        """FireReset (SB3): FIRE then action 2, each a full MaxAndSkip step. Returns False on a game over."""
+        for a in (1, 2):
+            r, _ = self._skip(g, a)
+            g.episode_return += r  # reset-step rewards count for the raw episode stats, not for training
+            if g.ale.game_over():
+                return False
+        return True
+
+    def _new_game(self, i: int, g: _Game) -> None:
+        """Real reset without a buffer: reset_game, NoopReset (1..noop_max single-frame NOOPs), FireReset."""
+        ale = g.ale
+        for _ in range(10):  # a game that ends during its own reset is restarted (as SB3 does)
+            ale.reset_game()
+            g.episode_return, g.start_game_score, g.agent_step, g.frame = 0.0, 0.0, 0, 0
+            ok = True
+            noops = int(g.noop_rng.integers(1, self.cfg.noop_max + 1)) if self.cfg.noop_max > 0 else 0
+            for _ in range(noops):
+                g.episode_return += ale.act(g.actions[0])
+                g.frame += 1
+                if ale.game_over():
+                    ok = False
+                    break
+            if ok and self.cfg.fire_reset:
+                ok = self._fire(g)
+                frame = self.fb0
+            else:
+                ale.getScreenGrayscale(self.fb1)  # NoopReset returns the raw last frame (no max-pool)
+                frame = self.fb1
+            if ok:
+                break
+        g.lives = ale.lives()
+        self._fill(i, frame)
+
+    def _memento_reset(self, i: int, g: _Game) -> None:
+        """Memento reset (Sec. 3.2.2): restore a uniformly sampled buffer state; no no-ops, no FIRE."""
+        m = self.memento
+        k = int(g.memento_rng.integers(len(m["lives"])))
+        g.ale.restoreState(ale_py.ALEState(self.m_states[k, : m["lengths"][k]].tobytes()))
+        # restoreState does not refresh the screen: the first obs is the stored stack, never the screen
+        self.sh["obs"][i] = self.m_obs[k]
+        g.lives = int(m["lives"][k])
+        g.start_game_score = float(m["game_scores"][k])  # score offset kept out of the rewards
+        g.episode_return = 0.0
+        g.agent_step = int(m["agent_steps"][k])
+        g.frame = int(m["frames"][k])
+
+    def _real_reset(self, i: int, g: _Game) -> None:
+        if self.memento is not None:
+            self._memento_reset(i, g)
+        else:
+            self._new_game(i, g)
+
+    # -- commands ---------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        for j, g in enumerate(self.games):
+            self._real_reset(self.lo + j, g)
+
+    def step(self) -> None:
+        sh, cfg = self.sh, self.cfg
+        actions, rew, term, trunc, ended = sh["actions"], sh["rewards"], sh["terminated"], sh["truncated"], sh["ended"]
+        ep_r, ep_score, ep_l, ep_frames = sh["ep_r"], sh["ep_score"], sh["ep_l"], sh["ep_frames"]
+        for j, g in enumerate(self.games):
+            i = self.lo + j
+            r, _ = self._skip(g, int(actions[i]))
+            self._push(i)
+            g.agent_step += 1
+            g.episode_return += r
+            rew[i] = r
+            lives = g.ale.lives()
+            game_over = g.ale.game_over()
+            truncated = (not game_over) and g.frame >= cfg.max_episode_frames  # frame cap over the whole game
+            life_lost = 0 < lives < g.lives  # SB3 EpisodicLifeEnv
+            g.lives = lives
+            term[i] = game_over or (cfg.episodic_life and life_lost)
+            trunc[i] = truncated
+            if not (game_over or truncated) and cfg.episodic_life and life_lost:
+                # EpisodicLife soft reset: the game continues (unlike gymnasium's AtariPreprocessing, whose
+                # terminal_on_life_loss makes the next reset() a full game reset); SB3/CleanRL step NOOP once,
+                # then FireReset. Rewards of these injected steps go to the raw stats only.
+                r0, _ = self._skip(g, 0)
+                g.episode_return += r0
+                if not g.ale.game_over() and cfg.fire_reset:
+                    self._fire(g)
+                g.lives = g.ale.lives()
+                game_over = g.ale.game_over()
+                if not game_over:
+                    self._fill(i, self.fb0)
+            if game_over or truncated:
+                ended[i] = True
+                ep_r[i] = g.episode_return
+                ep_score[i] = g.start_game_score + g.episode_return
+                ep_l[i] = g.agent_step
+                ep_frames[i] = g.frame
+                self._real_reset(i, g)
+            else:
+                ended[i] = False
+
+    def clone(self, indices: list[int]) -> list[dict]:
+        out = []
+        for i in indices:
+            g = self.games[i - self.lo]
+            out.append({
+                "ale_state": g.ale.cloneState(include_rng=True).serialize(),
+                "lives": int(g.lives),
+                "game_score": float(g.start_game_score + g.episode_return),
+                "episode_return": float(g.episode_return),
+                "start_game_score": float(g.start_game_score),
+                "agent_step": int(g.agent_step),
+                "frame": int(g.frame),
+                # the per-env no-op and start-state streams, so a resumed run replays the same future resets
+                "rng_state": {"noop": g.noop_rng.bit_generator.state, "memento": g.memento_rng.bit_generator.state},
+            })
+        return out
+
+    def restore(self, indices: list[int], states: list[dict]) -> None:
+        for i, s in zip(indices, states):
+            g = self.games[i - self.lo]
+            g.ale.restoreState(ale_py.ALEState(bytes(s["ale_state"])))
+            self.sh["obs"][i] = s["observation"]
+            g.lives = int(s["lives"])
+            g.episode_return = float(s["episode_return"])
+            g.start_game_score = float(s["start_game_score"])
+            g.agent_step = int(s["agent_step"])
+            g.frame = int(s["frame"])
+            if "rng_state" in s:
+                g.noop_rng.bit_generator.state = s["rng_state"]["noop"]
+                g.memento_rng.bit_generator.state = s["rng_state"]["memento"]
+
+
+_SHARED_FIELDS = {  # name -> (dtype, per-env shape)
+    "obs": (np.uint8, (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE)),
+    "actions": (np.int64, ()),
+    "rewards": (np.float64, ()),
+    "terminated": (np.bool_, ()),
+    "truncated": (np.bool_, ()),
+    "ended": (np.bool_, ()),
+    "ep_r": (np.float64, ()),
+    "ep_score": (np.float64, ()),
+    "ep_l": (np.int64, ()),
+    "ep_frames": (np.int64, ()),
+}
+
+
+def _alloc_shared(ctx, num_envs: int) -> dict:
+    shared = {}
+    for name, (dtype, shape) in _SHARED_FIELDS.items():
+        nbytes = int(np.dtype(dtype).itemsize * num_envs * int(np.prod(shape, dtype=np.int64)))
+        shared[name] = (ctx.RawArray("B", max(nbytes, 1)), num_envs)
+    return shared
+
+
+def _views(shared: dict) -> dict:
+    out = {}
+    for name, (raw, n) in shared.items():
+        dtype, shape = _SHARED_FIELDS[name]
+        out[name] = np.frombuffer(raw, dtype=dtype, count=n * int(np.prod(shape, dtype=np.int64))).reshape(
+            (n, *shape))
+    return out
+
+
+def _one_line(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {msg[0] if msg else ''}"
+
+
+def _dispatch(block: _Block, cmd: str, arg):
+    if cmd == "step":
+        return block.step()
+    if cmd == "reset":
+        if arg is not None:  # a new seed: fresh emulators and generators
+            block.seed(arg)
+        return block.reset()
+    if cmd == "clone":
+        return block.clone(arg)
+    if cmd == "restore":
+        return block.restore(*arg)
+    raise ValueError(f"unknown command {cmd!r}")
+
+
+def _worker_main(conn, lo: int, hi: int, cfg: _Config, shared: dict, memento: dict | None) -> None:
+    cv2.setNumThreads(1)  # one core per worker; the resize is tiny
+    try:
+        block = _Block(lo, hi, cfg, shared, memento)
+        conn.send(("ok", None))
+    except Exception as e:  # noqa: BLE001 - surfaced as one line in the parent
+        conn.send(("error", _one_line(e)))
+        return
+    while True:
+        try:
+            cmd, arg = conn.recv()
+        except (EOFError, KeyboardInterrupt, OSError):
+            return
+        if cmd == "close":
+            conn.send(("ok", None))
+            return
+        try:
+            conn.send(("ok", _dispatch(block, cmd, arg)))
+        except KeyboardInterrupt:
+            return
+        except Exception as e:  # noqa: BLE001
+            conn.send(("error", _one_line(e)))
+
+
+@contextlib.contextmanager
+def _bare_main():
+    """Spawned workers would re-import the parent's __main__ script (and so torch); hide it while starting."""
+    main = sys.modules.get("__main__")
+    added = _HERE not in sys.path
+    if added:
+        sys.path.append(_HERE)  # so the child can import this module by name
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        if main is not None:
+            sys.modules["__main__"] = main
+        if added:
+            sys.path.remove(_HERE)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Parent side: the Atari vector env
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class MementoAtariVectorEnv(VectorEnv):
+    """N deepmind-preprocessed Atari games in worker processes; SAME_STEP autoreset; optional Memento buffer."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, env_id: str, num_envs: int, seed: int, *, memento_buffer=None, episodic_life: bool = True,
+                 clip_rewards: bool = True, max_episode_frames: int = 108_000, noop_max: int = 30,
+                 frame_skip: int = 4, num_workers: int | None = None):
+        self._procs, self._conns, self._blocks = [], [], []
+        self.closed = False
+        if int(num_envs) < 1:
+            raise EnvError(f"num_envs is {num_envs}, expected >= 1")
+        if int(frame_skip) < 1:
+            raise EnvError(f"frame_skip is {frame_skip}, expected >= 1")
+        self.spec_atari = atari_spec(env_id)
+        self.num_envs = int(num_envs)
+        self.env_id = env_id
+        self.seed = int(seed)
+        self.clip_rewards = bool(clip_rewards)
+        self.env_info = atari_env_info(self.spec_atari, frame_skip, noop_max)
+        self.single_observation_space = gym.spaces.Box(0, 255, (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE), np.uint8)
+        self.single_action_space = gym.spaces.Discrete(self.spec_atari.num_actions)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.memento_buffer = None
+        if memento_buffer is not None:
+            buf = memento_buffer if isinstance(memento_buffer, MementoBuffer) else MementoBuffer.load(
+                memento_buffer, expect_env_info=self.env_info)
+            if isinstance(memento_buffer, MementoBuffer):
+                check_same_game(self.env_info, buf.metadata, "memento buffer")
+            self.memento_buffer = buf
+        cfg = _Config(rom_path=self.spec_atari.rom_path, fire_reset=self.spec_atari.fire_reset,
+                      frame_skip=int(frame_skip), noop_max=int(noop_max), episodic_life=bool(episodic_life),
+                      max_episode_frames=int(max_episode_frames), seed=self.seed)
+        self._ctx = mp.get_context("spawn")
+        self._shared = _alloc_shared(self._ctx, self.num_envs)
+        self._sh = _views(self._shared)
+        memento = self._share_buffer(self.memento_buffer) if self.memento_buffer is not None else None
+        self._memento = memento  # keep the shared blocks alive: freed blocks get reused by the heap
+        nw = min(self.num_envs, os.cpu_count() or 1) if num_workers is None else int(num_workers)
+        bounds = np.linspace(0, self.num_envs, max(nw, 1) + 1).round().astype(int)
+        self._ranges = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        self._stepped = False
+        if nw == 0:  # in-process (debugging, tiny tests)
+            self._blocks = [_Block(0, self.num_envs, cfg, self._shared, memento)]
+            self._ranges = [(0, self.num_envs)]
+            return
+        try:
+            with _bare_main():
+                for w, (lo, hi) in enumerate(self._ranges):
+                    parent, child = self._ctx.Pipe()
+                    p = self._ctx.Process(target=_worker_main, args=(child, lo, hi, cfg, self._shared, memento),
+                                          daemon=True, name=f"memento_env-{w}")
+                    p.start()
+                    child.close()
+                    self._procs.append(p)
+                    self._conns.append(parent)
+            for w in range(len(self._conns)):
+                self._recv(w)
+        except BaseException:
+            self.close()
+            raise
+
+    def _share_buffer(self, buf: MementoBuffer) -> dict:
+        m = len(buf)
+        width = max(len(s) for s in buf.ale_states)
+        states = self._ctx.RawArray("B", m * width)
+        st = np.frombuffer(states, np.uint8).reshape(m, width)
+        for k, s in enumerate(buf.ale_states):
+            st[k, : len(s)] = np.frombuffer(s, np.uint8)
+        obs = self._ctx.RawArray("B", buf.observations.nbytes)
+        np.frombuffer(obs, np.uint8)[:] = buf.observations.reshape(-1)
+        return {"observations": obs, "ale_states": states,
+                "lengths": np.array([len(s) for s in buf.ale_states], np.int64),
+                "lives": buf.lives.copy(), "game_scores": buf.game_scores.copy(),
+                "agent_steps": buf.agent_steps.copy(), "frames": buf.frames.copy()}
+
+    # -- plumbing ---------------------------------------------------------------------------------------------
+    def _recv(self, w: int):
+        try:
+            status, res = self._conns[w].recv()
+        except (EOFError, OSError):
+            p = self._procs[w]
+            p.join(timeout=1.0)
+            raise WorkerError(f"{self.env_id}: worker {w} died (exit code {p.exitcode})") from None
+        if status != "ok":
+            raise WorkerError(f"{self.env_id}: worker {w}: {res}")
+        return res
+
+    def _broadcast(self, cmd: str, arg=None) -> list:
+        self._check_open()
+        if self._blocks:
+            return [_dispatch(self._blocks[0], cmd, arg)]
+        for c in self._conns:
+            c.send((cmd, arg))
+        return [self._recv(w) for w in range(len(self._conns))]
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise EnvError(f"{self.env_id}: the vector env is closed")
+
+    def _worker_of(self, i: int) -> int:
+        for w, (lo, hi) in enumerate(self._ranges):
+            if lo <= i < hi:
+                return w
+        raise EnvError(f"env index {i} is out of range, expected 0..{self.num_envs - 1}")
+
+    def _per_worker(self, cmd: str, indices: list[int], make_arg) -> dict:
+        """One round trip to only the workers that own `indices`; returns {env index: result}."""
+        self._check_open()
+        groups: dict[int, list[int]] = {}
+        for i in indices:
+            groups.setdefault(self._worker_of(int(i)), []).append(int(i))
+        results: dict[int, Any] = {}
+        if self._blocks:
+            replies = {w: _dispatch(self._blocks[0], cmd, make_arg(idx)) for w, idx in groups.items()}
+        else:
+            for w, idx in groups.items():
+                self._conns[w].send((cmd, make_arg(idx)))
+            replies = {w: self._recv(w) for w in groups}
+        for w, idx in groups.items():
+            results.update(zip(idx, replies[w] or [None] * len(idx)))
+        return results
+
+    # -- gymnasium API ----------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        reseed = None
+        if seed is not None and (int(seed) != self.seed or self._stepped):
+            reseed = int(seed)
+            self.seed = reseed
+        self._broadcast("reset", reseed)
+        self._stepped = True
+        return self._sh["obs"].copy(), {}
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,):
+            raise EnvError(f"actions have shape {actions.shape}, expected ({self.num_envs},)")
+        self._sh["actions"][:] = actions
+        self._broadcast("step")
+        self._stepped = True
+        sh = self._sh
+        raw = sh["rewards"].astype(np.float32)
+        rewards = np.sign(raw) if self.clip_rewards else raw  # reward clipping for training only
+        infos: dict = {}
+        ended = sh["ended"]
+        if ended.any():
+            infos["episode"] = {"r": sh["ep_r"].copy(), "score": sh["ep_score"].copy(), "l": sh["ep_l"].copy(),
+                                "frames": sh["ep_frames"].copy()}
+            infos["_episode"] = ended.copy()
+        return sh["obs"].copy(), rewards, sh["terminated"].copy(), sh["truncated"].copy(), infos
+
+    def clone_states(self, indices: list[int]) -> list[dict]:
+        """Full state of envs `indices` now (agent-step boundary). Note: an env whose game ended in the last
+        step has already been reset (SAME_STEP), so this clones the next episode's start state."""
+        res = self._per_worker("clone", [int(i) for i in indices], lambda idx: idx)
+        out = []
+        for i in indices:
+            d = dict(res[int(i)])
+            d["observation"] = self._sh["obs"][int(i)].copy()
+            out.append(d)
+        return out
+
+    def restore_states(self, indices: list[int], states: list[dict]) -> np.ndarray:
+        """Continue envs `indices` exactly from `states` (bookkeeping included); returns their observations."""
+        indices = [int(i) for i in indices]
+        if len(indices) != len(states):
+            raise EnvError(f"restore_states: {len(indices)} indices but {len(states)} states")
+        for s in states:
+            missing = [k for k in _STATE_KEYS if k not in s]
+            if missing:
+                raise EnvError(f"restore_states: state is missing field '{missing[0]}'")
+            if np.asarray(s["observation"]).shape != self.single_observation_space.shape:
+                raise EnvError(f"restore_states: field 'observation' has shape {np.asarray(s['observation']).shape}"
+                               f", expected {self.single_observation_space.shape}")
+        by_index = dict(zip(indices, states))
+        self._per_worker("restore", indices, lambda idx: (idx, [by_index[i] for i in idx]))
+        self._stepped = True
+        return self._sh["obs"][indices].copy()
+
+    def close_extras(self, **kwargs) -> None:
+        for c in self._conns:
+            with contextlib.suppress(Exception):
+                c.send(("close", None))
+        for p in self._procs:
+            p.join(timeout=2.0)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=1.0)
+            if p.is_alive():
+                p.kill()
+                p.join(timeout=1.0)
+        for c in self._conns:
+            with contextlib.suppress(Exception):
+                c.close()
+        self._procs, self._conns, self._blocks = [], [], []
+
+    def close(self, **kwargs) -> None:
+        if getattr(self, "closed", True) and not getattr(self, "_procs", None):
+            return
+        self.close_extras()
+        self.closed = True
+
+    def __del__(self):
+        with contextlib.suppress(Exception):
+            self.close()
+
+    def __repr__(self) -> str:
+        return f"MementoAtariVectorEnv({self.env_id}, num_envs={self.num_envs}, workers={max(len(self._procs), 1)})"
+
+
+_STATE_KEYS = ("ale_state", "observation", "lives", "game_score", "episode_return", "start_game_score",
+               "agent_step", "frame")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Non-Atari ids with vector observations (CartPole-v1): same step/info contract, in-process
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class GymVectorEnv(VectorEnv):
+    """Plain gymnasium envs, SAME_STEP autoreset, episode stats with "r", "score" (= r), "l", "frames" (= l)."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, env_id: str, num_envs: int, seed: int, clip_rewards: bool = False):
+        self.closed = False
+        self.envs = []
+        try:
+            self.envs = [gym.make(env_id) for _ in range(int(num_envs))]
+        except gym.error.Error as e:
+            raise EnvError(f"env id {env_id!r}: unknown to gymnasium and not an ale-py "
+                           f"'<Game>{_ATARI_SUFFIX}' id ({_one_line(e)})") from None
+        space = self.envs[0].observation_space
+        if not (isinstance(space, gym.spaces.Box) and len(space.shape) == 1):
+            raise EnvError(f"env id {env_id!r}: expected a 1-D Box observation space or an Atari "
+                           f"'<Game>{_ATARI_SUFFIX}' id, got {space}")
+        if not isinstance(self.envs[0].action_space, gym.spaces.Discrete):
+            raise EnvError(f"env id {env_id!r}: expected a Discrete action space, got {self.envs[0].action_space}")
+        self.env_id, self.num_envs, self.seed, self.clip_rewards = env_id, int(num_envs), int(seed), clip_rewards
+        self.single_observation_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32),
+                                                       space.shape, np.float32)
+        self.single_action_space = self.envs[0].action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.env_info = {"env_id": env_id, "rom": None, "ale_py_version": None,
+                         "num_actions": int(self.single_action_space.n), "action_meanings": None,
+                         "preprocessing": {}}
+        self._ret = np.zeros(self.num_envs)
+        self._len = np.zeros(self.num_envs, np.int64)
+        self._obs = np.zeros((self.num_envs, *space.shape), np.float32)
+        self._seeded = False
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None or not self._seeded:
+            base = self.seed if seed is None else int(seed)
+            seeds = [base + i for i in range(self.num_envs)]
+            self._seeded = True
+        else:
+            seeds = [None] * self.num_envs
+        for i, (env, s) in enumerate(zip(self.envs, seeds)):
+            self._obs[i] = env.reset(seed=s)[0]
+        self._ret[:] = 0
+        self._len[:] = 0
+        return self._obs.copy(), {}
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        rew = np.zeros(self.num_envs, np.float32)
+        term = np.zeros(self.num_envs, bool)
+        trunc = np.zeros(self.num_envs, bool)
+        ended = np.zeros(self.num_envs, bool)
+        ep_r, ep_l = np.zeros(self.num_envs), np.zeros(self.num_envs, np.int64)
+        for i, env in enumerate(self.envs):
+            obs, r, te, tr, _ = env.step(int(actions[i]))
+            rew[i], term[i], trunc[i] = r, te, tr
+            self._ret[i] += r
+            self._len[i] += 1
+            if te or tr:
+                ended[i], ep_r[i], ep_l[i] = True, self._ret[i], self._len[i]
+                self._ret[i], self._len[i] = 0.0, 0
+                obs, _ = env.reset()
+            self._obs[i] = obs
+        infos: dict = {}
+        if ended.any():
+            infos["episode"] = {"r": ep_r, "score": ep_r.copy(), "l": ep_l, "frames": ep_l.copy()}
+            infos["_episode"] = ended
+        return self._obs.copy(), (np.sign(rew) if self.clip_rewards else rew), term, trunc, infos
+
+    # no clone_states / restore_states: only Atari ids can be cloned (callers test hasattr)
+
+    def close_extras(self, **kwargs) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def make_vector_env(env_id: str, num_envs: int, seed: int, *, memento_buffer: str | Path | None = None,
+                    episodic_life: bool = True, clip_rewards: bool = True, max_episode_frames: int = 108_000,
+                    noop_max: int = 30, frame_skip: int = 4, num_workers: int | None = None) -> VectorEnv:
+    """Atari `*NoFrameskip-v4` -> deepmind-stack MementoAtariVectorEnv; 1-D-obs gymnasium ids -> GymVectorEnv.
+
+    SAME_STEP autoreset. infos["episode"] = {"r", "score", "l", "frames"} and infos["_episode"] appear only on
+    steps where some env's game ended (game over or frame cap), never on a mere life loss. In a Memento episode
+    "r" is the return since the restored start state, "score" = the start state's game score + "r", and "l" /
+    "frames" continue the stored game's counters (the frame cap counts the whole game). `memento_buffer` may also
+    be an already loaded MementoBuffer. num_workers: None = min(num_envs, cpu count); 0 = run in-process.
+    """
+    if is_atari_id(env_id):
+        return MementoAtariVectorEnv(env_id, num_envs, seed, memento_buffer=memento_buffer,
+                                     episodic_life=episodic_life, clip_rewards=clip_rewards,
+                                     max_episode_frames=max_episode_frames, noop_max=noop_max,
+                                     frame_skip=frame_skip, num_workers=num_workers)
+    if memento_buffer is not None:
+        raise EnvError(f"env id {env_id!r}: a Memento buffer needs an Atari '<Game>{_ATARI_SUFFIX}' id")
+    # CartPole has no reward to clip (all +1); clip_rewards is honoured anyway for symmetry
+    return GymVectorEnv(env_id, num_envs, seed, clip_rewards=clip_rewards)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The Memento buffer file
+# ----------------------------------------------------------------------------------------------------------------
+
+_ROW_FIELDS = {  # npz field -> (dtype, per-row shape or None for "any"), besides ale_states / metadata
+    "ale_state_lengths": (np.int64, ()),
+    "observations": (np.uint8, (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE)),
+    "max_returns": (np.float64, ()),
+    "game_scores": (np.float64, ()),
+    "start_game_scores": (np.float64, ()),
+    "agent_steps": (np.int64, ()),
+    "frames": (np.int64, ()),
+    "lives": (np.int64, ()),
+}
+_META_TYPES = {"format_version": int, "env_id": str, "rom": (str, type(None)), "ale_py_version": (str, type(None)),
+               "num_actions": int, "action_meanings": (list, type(None)), "preprocessing": dict, "provenance": dict,
+               "created_at": str}
+
+
+@dataclass
+class MementoBuffer:
+    ale_states: list[bytes]
+    observations: np.ndarray  # uint8 (M, 4, 84, 84)
+    max_returns: np.ndarray  # float64 (M,) max raw return of the state's episode (eq. 3.3)
+    game_scores: np.ndarray  # float64 (M,) game score at the state
+    start_game_scores: np.ndarray  # float64 (M,) game score at the start state of the state's episode
+    agent_steps: np.ndarray  # int64 (M,)
+    frames: np.ndarray  # int64 (M,) emulator frames within the game
+    lives: np.ndarray  # int64 (M,)
+    metadata: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.ale_states)
+
+    def state(self, i: int) -> dict:
+        """The state dict of row i, as clone_states returns it (restore_states accepts it)."""
+        return {"ale_state": self.ale_states[i], "observation": self.observations[i].copy(),
+                "lives": int(self.lives[i]), "game_score": float(self.game_scores[i]),
+                "episode_return": float(self.game_scores[i] - self.start_game_scores[i]),
+                "start_game_score": float(self.start_game_scores[i]), "agent_step": int(self.agent_steps[i]),
+                "frame": int(self.frames[i])}
+
+    @classmethod
+    def from_states(cls, states: list[dict], max_returns, env_info: dict, provenance: dict) -> MementoBuffer:
+        if not isinstance(provenance, dict):
+            raise BufferError(f"memento buffer: field 'provenance' is {type(provenance).__name__}, expected a dict")
+        max_returns = np.asarray(max_returns, np.float64).reshape(-1)
+        if len(max_returns) != len(states):
+            raise BufferError(f"memento buffer: field 'max_returns' has {len(max_returns)} entries, "
+                              f"expected {len(states)} (one per state)")
+        meta = {"format_version": FORMAT_VERSION, "env_id": env_info["env_id"], "rom": env_info.get("rom"),
+                "ale_py_version": env_info.get("ale_py_version"), "num_actions": int(env_info["num_actions"]),
+                "action_meanings": env_info.get("action_meanings"),
+                "preprocessing": dict(env_info.get("preprocessing") or {}), "provenance": dict(provenance),
+                "created_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+        obs_shape = (0, FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE)
+        return cls(
+            ale_states=[bytes(s["ale_state"]) for s in states],
+            observations=np.stack([np.asarray(s["observation"], np.uint8) for s in states]) if states else
+            np.zeros(obs_shape, np.uint8),
+            max_returns=max_returns,
+            game_scores=np.array([s["game_score"] for s in states], np.float64),
+            start_game_scores=np.array([s["start_game_score"] for s in states], np.float64),
+            agent_steps=np.array([s["agent_step"] for s in states], np.int64),
+            frames=np.array([s["frame"] for s in states], np.int64),
+            lives=np.array([s["lives"] for s in states], np.int64),
+            metadata=meta,
+        )
+
+    def _arrays(self) -> dict:
+        m = len(self)
+        width = max((len(s) for s in self.ale_states), default=0)
+        states = np.zeros((m, width), np.uint8)
+        for k, s in enumerate(self.ale_states):
+            states[k, : len(s)] = np.frombuffer(s, np.uint8)
+        return {
+            "ale_states": states,
+            "ale_state_lengths": np.array([len(s) for s in self.ale_states], np.int64),
+            "observations": np.ascontiguousarray(self.observations, np.uint8),
+            "max_returns": np.asarray(self.max_returns, np.float64),
+            "game_scores": np.asarray(self.game_scores, np.float64),
+            "start_game_scores": np.asarray(self.start_game_scores, np.float64),
+            "agent_steps": np.asarray(self.agent_steps, np.int64),
+            "frames": np.asarray(self.frames, np.int64),
+            "lives": np.asarray(self.lives, np.int64),
+            "metadata": np.array(_dump_metadata(self.metadata)),  # 0-d unicode, no pickle
+        }
+
+    def save(self, path: str | Path) -> None:
+        """Atomic write: temp file in the same folder, then os.replace. Validates first (never writes a bad file)."""
+        path = Path(path)
+        try:
+            arrays = self._arrays()
+        except TypeError as e:
+            raise BufferError(f"{path}: field 'metadata' is not JSON-serialisable ({_one_line(e)})") from None
+        _check_arrays(arrays, str(path))
+        _parse_metadata(arrays["metadata"], str(path))
+        fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:  # a file object: np.savez would append ".npz" to a bare name
+                np.savez_compressed(f, **arrays)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: str | Path, expect_env_info: dict | None = None) -> MementoBuffer:
+        """Validate everything; every problem is a one-line BufferError naming the file and the field."""
+        p = str(path)
+        if not os.path.exists(p):
+            raise BufferError(f"{p}: file not found (expected a Memento buffer .npz)")
+        try:
+            npz = np.load(p, allow_pickle=False)
+        except Exception as e:  # noqa: BLE001 - truncated / not a zip / not npy
+            raise BufferError(f"{p}: not a readable .npz file ({_one_line(e)}); expected a Memento buffer") from None
+        if not isinstance(npz, np.lib.npyio.NpzFile):
+            raise BufferError(f"{p}: is a single .npy array, expected a Memento buffer .npz")
+        arrays = {}
+        with npz:
+            for name in ("metadata", "ale_states", *_ROW_FIELDS):
+                if name not in npz.files:
+                    raise BufferError(f"{p}: missing field '{name}'")
+                try:
+                    arrays[name] = npz[name]
+                except ValueError as e:
+                    if "allow_pickle" in str(e) or "Object arrays" in str(e):
+                        raise BufferError(f"{p}: field '{name}' is a pickled object array, expected a plain "
+                                          f"numeric array (allow_pickle=False)") from None
+                    raise BufferError(f"{p}: field '{name}' is unreadable ({_one_line(e)})") from None
+                except Exception as e:  # noqa: BLE001 - zip member truncated / crc error
+                    raise BufferError(f"{p}: field '{name}' is unreadable ({_one_line(e)})") from None
+        _check_arrays(arrays, p)
+        meta = _parse_metadata(arrays["metadata"], p)
+        if meta["format_version"] != FORMAT_VERSION:
+            raise BufferError(f"{p}: field 'metadata.format_version' is {meta['format_version']!r}, "
+                              f"expected {FORMAT_VERSION}")
+        if meta["ale_py_version"] is not None and meta["ale_py_version"] != ale_py.__version__:
+            raise BufferError(f"{p}: field 'metadata.ale_py_version' is {meta['ale_py_version']!r}, expected "
+                              f"{ale_py.__version__!r} (serialized ALE states are not portable across versions)")
+        if expect_env_info is not None:
+            try:
+                check_same_game(expect_env_info, meta, p)
+            except IncompatibleError as e:
+                raise BufferIncompatibleError(str(e)) from None
+        lengths = arrays["ale_state_lengths"]
+        states = arrays["ale_states"]
+        return cls(
+            ale_states=[states[k, : lengths[k]].tobytes() for k in range(len(lengths))],
+            observations=arrays["observations"], max_returns=arrays["max_returns"],
+            game_scores=arrays["game_scores"], start_game_scores=arrays["start_game_scores"],
+            agent_steps=arrays["agent_steps"], frames=arrays["frames"], lives=arrays["lives"], metadata=meta,
+        )
+
+
+def _dump_metadata(meta: dict) -> str:
+    return json.dumps(meta, sort_keys=True, allow_nan=False)
+
+
+def _check_arrays(arrays: dict, where: str) -> None:
+    st = arrays["ale_states"]
+    if st.dtype != np.uint8 or st.ndim != 2:
+        raise BufferError(f"{where}: field 'ale_states' has dtype {st.dtype} shape {st.shape}, expected uint8 (M, L)")
+    m = st.shape[0]
+    if m == 0:
+        raise BufferError(f"{where}: field 'ale_states' is empty, expected at least one state")
+    for name, (dtype, shape) in _ROW_FIELDS.items():
+        a = arrays[name]
+        if a.dtype != dtype or a.shape != (m, *shape):
+            raise BufferError(f"{where}: field '{name}' has dtype {a.dtype} shape {a.shape}, expected "
+                              f"{np.dtype(dtype).name} shape {(m, *shape)}")
+    lengths = arrays["ale_state_lengths"]
+    if (lengths <= 0).any() or (lengths > st.shape[1]).any():
+        raise BufferError(f"{where}: field 'ale_state_lengths' has values outside 1..{st.shape[1]}")
+    md = arrays["metadata"]
+    if md.shape != () or md.dtype.kind != "U":
+        raise BufferError(f"{where}: field 'metadata' has dtype {md.dtype} shape {md.shape}, expected a 0-d "
+                          f"unicode JSON string")
+
+
+def _parse_metadata(md: np.ndarray, where: str) -> dict:
+    try:
+        meta = json.loads(str(md[()]))
+    except json.JSONDecodeError as e:
+        raise BufferError(f"{where}: field 'metadata' is not valid JSON ({e.msg})") from None
+    if not isinstance(meta, dict):
+        raise BufferError(f"{where}: field 'metadata' is a JSON {type(meta).__name__}, expected an object")
+    for key, types_ in _META_TYPES.items():
+        if key not in meta:
+            raise BufferError(f"{where}: missing field 'metadata.{key}'")
+        if not isinstance(meta[key], types_) or (types_ is int and isinstance(meta[key], bool)):
+            raise BufferError(f"{where}: field 'metadata.{key}' is {type(meta[key]).__name__}, expected "
+                              f"{types_.__name__ if isinstance(types_, type) else types_[0].__name__}")
+    return meta
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Restore fidelity
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def check_restore_fidelity(env_id: str, states: list[dict], num_steps: int = 200, seed: int = 0,
+                           max_states: int = 8, frame_skip: int = 4) -> None:
+    """Restore a sample of `states` into two emulators with different histories, play the same random actions
+    in both for `num_steps` agent steps and compare rewards, game-over flags and screens at every agent step.
+    Raises RestoreFidelityError naming the game on the first divergence."""
+    spec = atari_spec(env_id)
+    if not states:
+        return
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(states), size=min(max_states, len(states)), replace=False)
+    a, b = _new_ale(spec.rom_path, seed), _new_ale(spec.rom_path, seed + 1)
+    acts = a.getMinimalActionSet()
+    for _ in range(97):  # b gets a different history than the fresh a
+        b.act(acts[int(rng.integers(len(acts)))])
+    h, w = a.getScreenDims()
+    sa, sb = np.empty((h, w), np.uint8), np.empty((h, w), np.uint8)
+    for k in pick:
+        data = bytes(states[int(k)]["ale_state"])
+        try:
+            a.restoreState(ale_py.ALEState(data))
+            b.restoreState(ale_py.ALEState(data))
+        except Exception as e:  # noqa: BLE001
+            raise RestoreFidelityError(f"{env_id}: state {int(k)} cannot be restored ({_one_line(e)})") from None
+        for t in range(num_steps):
+            act = acts[int(rng.integers(len(acts)))]
+            ra = rb = 0
+            for _ in range(frame_skip):
+                ra += a.act(act)
+                rb += b.act(act)
+            a.getScreenGrayscale(sa)
+            b.getScreenGrayscale(sb)
+            if ra != rb or a.game_over() != b.game_over() or a.lives() != b.lives() or not np.array_equal(sa, sb):
+                raise RestoreFidelityError(
+                    f"{env_id}: restored state {int(k)} diverges between two emulators after {t + 1} agent steps "
+                    f"(ale-py {ale_py.__version__} does not restore ROM '{spec.rom}' faithfully); refusing its states")
+            if a.game_over():
+                break
+        for _ in range(int(rng.integers(1, 50))):  # keep the two histories different for the next state
+            b.act(acts[int(rng.integers(len(acts)))])
+
+
+__all__ = [
+    "AtariSpec", "MementoAtariVectorEnv", "BufferError", "BufferIncompatibleError", "EnvError", "GymVectorEnv",
+    "IncompatibleError", "MementoBuffer", "RestoreFidelityError", "WorkerError", "atari_env_info", "atari_spec",
+    "check_restore_fidelity", "check_same_game", "is_atari_id", "make_vector_env", "rom_name",
+]

@@ -16,6 +16,7 @@ import datetime
 import json
 import multiprocessing as mp
 import os
+import signal
 import re
 import sys
 import tempfile
@@ -424,6 +425,8 @@ def _dispatch(block: _Block, cmd: str, arg):
 
 def _worker_main(conn, lo: int, hi: int, cfg: _Config, shared: dict, memento: dict | None) -> None:
     cv2.setNumThreads(1)  # one core per worker; the resize is tiny
+    # Ctrl-C reaches the whole process group: the parent decides when to stop (and first saves env states)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         block = _Block(lo, hi, cfg, shared, memento)
         conn.send(("ok", None))

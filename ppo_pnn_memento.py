@@ -505,9 +505,10 @@ def train(args: Args) -> dict:
                    "updates": state["update"], "best_score": state["best_score"], "best_update": state["best_update"],
                    "plateau_step": state["plateau_step"], "frozen_columns_unchanged": frozen_unchanged,
                    "interrupted": stop.requested and state["update"] < num_updates, **last_losses}
-        print(f"\ndone: {mode}, column {column} of {env_id}, {state['global_step']:,} agent steps in "
-              f"{format_duration(time.time() - start_time)}; best smoothed game score "
-              f"{state['best_score']:.1f} at update {state['best_update']} -> {run_dir / 'best.pt'}; "
+        best = (f"best smoothed game score {state['best_score']:.1f} at update {state['best_update']} -> "
+                f"{run_dir / 'best.pt'}" if state["best_update"] is not None else "no game finished: no best.pt")
+        print(f"\n{'interrupted' if summary['interrupted'] else 'done'}: {mode}, column {column} of {env_id}, "
+              f"{state['global_step']:,} agent steps in {format_duration(time.time() - start_time)}; {best}; "
               f"latest -> {run_dir / 'latest.pt'}" + ("" if frozen_unchanged else " (WARNING: frozen columns changed)"),
               flush=True)
         return summary
@@ -517,6 +518,7 @@ def train(args: Args) -> dict:
 
 if __name__ == "__main__":
     try:
-        train(tyro.cli(Args))
+        result = train(tyro.cli(Args))
     except ValueError as e:  # one-line errors from checkpoint / buffer / env validation
         raise SystemExit(f"error: {e}")
+    sys.exit(130 if result["interrupted"] else 0)

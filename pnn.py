@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 # Table 4.2: (filters, kernel, stride, ZeroPad2d (left, right, top, bottom)); the pads give 84->88 and 21->24
 # as in Appendix A.1, so the outputs are 21x21, 11x11 and 1x1.
@@ -45,9 +46,9 @@ class PNNBlock(nn.Module):
     """One layer of one column: its own layer W and, for columns > 1, the adapter V (per earlier column), alpha, A."""
 
     def __init__(self, make_layer, make_lateral, num_earlier: int, relu: bool, alpha_init: float, std: float,
-                 pad: tuple[int, int, int, int] | None = None):
+                 pad: tuple[int, int, int, int] = (0, 0, 0, 0)):
         super().__init__()
-        self.pad = nn.ZeroPad2d(pad) if pad is not None and any(pad) else nn.Identity()
+        self.pad = tuple(pad)  # ZeroPad2d (left, right, top, bottom) in front of W and A (Appendix A)
         self.relu = relu
         self.W = _init_layer(make_layer(), std)
         self.V = nn.ModuleList(_init_layer(make_lateral(), 1.0 if not relu else math.sqrt(2)) for _ in range(num_earlier))
@@ -59,12 +60,40 @@ class PNNBlock(nn.Module):
         # Phi = ReLU in hidden layers; identity in the heads (Appendix A.2: Identity-54/57 around the head adapter)
         return torch.relu(x) if self.relu else x
 
+    def covers_input(self, weight: torch.Tensor, x: torch.Tensor) -> bool:
+        left, right, top, bottom = self.pad
+        return weight.dim() == 2 or (x.shape[-2] + top + bottom, x.shape[-1] + left + right) == tuple(weight.shape[-2:])
+
+    def layer(self, weight: torch.Tensor, bias: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """W's geometry applied with `weight`: Linear, or ZeroPad2d + Conv2d computed the cheapest exact way."""
+        if weight.dim() == 2:
+            return F.linear(x, weight, bias)
+        if self.covers_input(weight, x):
+            # the kernel covers the whole input (conv3: 11x11 on 11x11): a matrix product, faster than a conv
+            return F.linear(F.pad(x, self.pad).flatten(1), weight.flatten(1), bias)[:, :, None, None]
+        left, right, top, bottom = self.pad
+        if left == right == top == bottom:  # symmetric: the conv pads itself (no padded copy of the input)
+            return F.conv2d(x, weight, bias, self.W.stride, padding=left)
+        return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)
+
+    def lateral(self, h_earlier: torch.Tensor) -> torch.Tensor:
+        """sum_t V_{t:c} alpha_{t:c} h_t for h_earlier of shape (t, batch, channels, ...), as one contraction."""
+        weight = torch.stack([V.weight.flatten(1) for V in self.V]) * self.alpha[:, None, None]  # (t, out, in)
+        bias = sum(V.bias for V in self.V)
+        if h_earlier.dim() == 5:  # 1x1 convs: contract over (earlier column, channel) at every pixel
+            return torch.einsum("toc,tbchw->bohw", weight, h_earlier) + bias[:, None, None]
+        return torch.einsum("toc,tbc->bo", weight, h_earlier) + bias
+
     def forward(self, h_own: torch.Tensor, h_earlier: torch.Tensor | None) -> torch.Tensor:
-        out = self.W(self.pad(h_own))
-        if self.A is not None:
-            # eq. 3.1: A_c Phi(sum_t V_{t:c} alpha_{t:c} h_t), A with the same padding, kernel and stride as W
-            lateral = sum(V(self.alpha[t] * h_earlier[t]) for t, V in enumerate(self.V))
-            out = out + self.A(self.pad(self.phi(lateral)))
+        if self.A is None:
+            return self.phi(self.layer(self.W.weight, self.W.bias, h_own))
+        # eq. 3.1: A_c Phi(sum_t V_{t:c} alpha_{t:c} h_t), A with the same padding, kernel and stride as W
+        lateral = self.phi(self.lateral(h_earlier))
+        if self.covers_input(self.W.weight, h_own):  # matrix products: two of them, no copy of the large weights
+            out = self.layer(self.W.weight, self.W.bias, h_own) + self.layer(self.A.weight, self.A.bias, lateral)
+        else:  # W h_c + A lateral as one conv over the concatenated inputs: the same sum, one faster conv
+            out = self.layer(torch.cat([self.W.weight, self.A.weight], dim=1), self.W.bias + self.A.bias,
+                             torch.cat([h_own, lateral], dim=1))
         return self.phi(out)
 
 
@@ -190,7 +219,7 @@ class PNN(nn.Module):
     # ----- forward ---------------------------------------------------------------------------------------------
     def _preprocess(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.dtype == torch.uint8:
-            return obs.float() / 255.0  # Table 4.2 input: frames scaled to [0, 1]
+            return obs.float().div_(255.0)  # Table 4.2 input: frames scaled to [0, 1]
         return obs.float()
 
     def _stacked_laterals(self, hiddens: list[list[torch.Tensor]]) -> list[torch.Tensor] | None:
@@ -199,22 +228,25 @@ class PNN(nn.Module):
             return None
         return [torch.stack([h[layer] for h in hiddens]) for layer in range(len(hiddens[0]))]
 
-    @torch.no_grad()
+    def _lateral_inputs(self, x: torch.Tensor, c: int) -> list[torch.Tensor] | None:
+        hiddens: list[list[torch.Tensor]] = []
+        with torch.no_grad():  # frozen columns: no graph
+            for t in range(c):
+                hiddens.append(self.columns[t].features(x, self._stacked_laterals(hiddens)))
+        return self._stacked_laterals(hiddens)
+
     def lateral_inputs(self, obs: torch.Tensor, column: int = -1) -> list[torch.Tensor] | None:
         """Activations of the frozen columns < `column` that its adapters read; None for column 1."""
         c = self._column_index(column)
-        x = self._preprocess(obs)
-        hiddens: list[list[torch.Tensor]] = []
-        for t in range(c):
-            hiddens.append(self.columns[t].features(x, self._stacked_laterals(hiddens)))
-        return self._stacked_laterals(hiddens)
+        return self._lateral_inputs(self._preprocess(obs), c) if c > 0 else None
 
     def forward(self, obs: torch.Tensor, column: int = -1,
                 laterals: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         c = self._column_index(column)
+        x = self._preprocess(obs)
         if laterals is None and c > 0:
-            laterals = self.lateral_inputs(obs, c)
-        hiddens = self.columns[c].features(self._preprocess(obs), laterals)
+            laterals = self._lateral_inputs(x, c)
+        hiddens = self.columns[c].features(x, laterals)
         return self.columns[c].heads(hiddens[-1], laterals[-1] if laterals else None)
 
     # ----- checkpoints -----------------------------------------------------------------------------------------
@@ -297,9 +329,10 @@ def count_parameters(model: PNN) -> ParameterCounts:
 def summary(model: PNN) -> str:
     """Per-layer table like Appendix A: column, layer, part (W / V_t / A / alpha), output shape, parameters."""
     x = torch.zeros((1, *model.obs_shape), dtype=torch.uint8 if model.arch["kind"] == "conv" else torch.float32)
-    shapes: dict[nn.Module, tuple] = {}
-    hooks = [m.register_forward_hook(lambda mod, i, o: shapes.__setitem__(mod, tuple(o.shape[1:])))
-             for m in model.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    shapes: dict[nn.Module, tuple] = {}  # block -> (input shape, output shape)
+    hooks = [m.register_forward_hook(lambda mod, i, o: shapes.__setitem__(mod, (list(i[0].shape[1:]),
+                                                                                 list(o.shape[1:]))))
+             for m in model.modules() if isinstance(m, PNNBlock)]
     with torch.no_grad():
         for c in range(model.num_columns):
             model(x, c)  # run every column's heads so each layer reports its output shape
@@ -310,11 +343,12 @@ def summary(model: PNN) -> str:
         names = [f"conv{i + 1}" if model.arch["kind"] == "conv" else f"fc{i + 1}" for i in range(len(column.blocks))]
         for name, block in [*zip(names, column.blocks), ("policy_head", column.policy_head),
                             ("value_head", column.value_head)]:
-            parts = [("W", block.W)] + [(f"V{t + 1}", v) for t, v in enumerate(block.V)]
-            parts += [("A", block.A)] if block.A is not None else []
-            for part, layer in parts:
+            in_shape, out_shape = shapes[block]
+            parts = [("W", block.W, out_shape)] + [(f"V{t + 1}", v, in_shape) for t, v in enumerate(block.V)]
+            parts += [("A", block.A, out_shape)] if block.A is not None else []
+            for part, layer, shape in parts:
                 n = sum(p.numel() for p in layer.parameters())
-                rows.append(f"{c + 1:>6}  {name:<12} {part:<6} {str(list(shapes.get(layer, ()))):<16} {n:>10,}")
+                rows.append(f"{c + 1:>6}  {name:<12} {part:<6} {str(shape):<16} {n:>10,}")
             if block.alpha is not None:
                 rows.append(f"{c + 1:>6}  {name:<12} {'alpha':<6} {'':<16} {block.alpha.numel():>10,}")
     counts = count_parameters(model)

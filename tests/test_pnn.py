@@ -171,3 +171,44 @@ def test_bad_checkpoints_give_one_line_errors(tmp_path):
         load_checkpoint(tmp_path / "foreign.pt")
     with pytest.raises(IndexError, match="column 3 does not exist"):
         PNN((4,), 2, 2)(vector_batch(), 3)
+
+
+def reference_forward(model, obs, column):
+    """eq. 3.1 written plainly (ZeroPad2d, then W and A as separate layers, V per earlier column)."""
+    x = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs.float()
+    hiddens = []  # hiddens[t] = inputs of the layers after the first, for column t
+    for t in range(column + 1):
+        col, h, own = model.columns[t], x, []
+        blocks = list(col.blocks)
+        for layer, block in enumerate(blocks):
+            pad = lambda v: torch.nn.functional.pad(v, block.pad) if v.dim() == 4 else v  # noqa: E731
+            out = block.W(pad(h))
+            if block.A is not None:
+                lateral = sum(V(block.alpha[s] * hiddens[s][layer - 1]) for s, V in enumerate(block.V))
+                out = out + block.A(pad(torch.relu(lateral)))
+            h = torch.relu(out)
+            if layer == len(blocks) - 1:
+                h = h.flatten(1)
+            own.append(h)
+        hiddens.append(own)
+    col = model.columns[column]
+    heads = []
+    for head in (col.policy_head, col.value_head):
+        out = head.W(hiddens[column][-1])
+        if head.A is not None:
+            out = out + head.A(sum(V(head.alpha[s] * hiddens[s][-1]) for s, V in enumerate(head.V)))
+        heads.append(out)
+    return heads[0], heads[1].squeeze(-1)
+
+
+@pytest.mark.parametrize("obs_shape,batch", [(ATARI, atari_batch), ((4,), vector_batch)])
+def test_fast_forward_equals_the_plain_eq_3_1(obs_shape, batch):
+    torch.manual_seed(4)
+    model = PNN(obs_shape, 6, 3, alpha_init=0.5)
+    obs = batch()
+    with torch.no_grad():
+        for c in range(3):
+            logits, value = model(obs, c)
+            ref_logits, ref_value = reference_forward(model, obs, c)
+            torch.testing.assert_close(logits, ref_logits, rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(value, ref_value, rtol=1e-4, atol=1e-5)

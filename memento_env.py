@@ -95,8 +95,8 @@ def rom_name(env_id: str) -> str:
 
 
 def _new_ale(rom_path: str, ale_seed: int) -> ale_py.ALEInterface:
+    ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)  # before construction: no banner per emulator
     ale = ale_py.ALEInterface()
-    ale.setLoggerMode(ale_py.LoggerMode.Error)
     ale.setFloat("repeat_action_probability", 0.0)  # v4 semantics: no sticky actions
     ale.setInt("frame_skip", 1)  # we skip (and max-pool) ourselves
     ale.setInt("random_seed", int(ale_seed) % (2**31 - 1))

@@ -77,24 +77,20 @@ class PNNBlock(nn.Module):
         return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)
 
     def lateral(self, h_earlier: torch.Tensor) -> torch.Tensor:
-        """sum_t V_{t:c} alpha_{t:c} h_t for h_earlier of shape (t, batch, channels, ...), as one contraction."""
-        weight = torch.stack([V.weight.flatten(1) for V in self.V]) * self.alpha[:, None, None]  # (t, out, in)
-        bias = sum(V.bias for V in self.V)
-        if h_earlier.dim() == 5:  # 1x1 convs: contract over (earlier column, channel) at every pixel
-            return torch.einsum("toc,tbchw->bohw", weight, h_earlier) + bias[:, None, None]
-        return torch.einsum("toc,tbc->bo", weight, h_earlier) + bias
+        """sum_t V_{t:c} alpha_{t:c} h_t, with alpha folded into V's weight: V(alpha h) = (alpha W_V) h + b_V."""
+        out = 0
+        for t, V in enumerate(self.V):
+            weight = self.alpha[t] * V.weight
+            layer = F.conv2d if weight.dim() == 4 else F.linear  # 1x1 conv (conv layers) or Linear (heads)
+            out = out + layer(h_earlier[t], weight, V.bias)
+        return out
 
     def forward(self, h_own: torch.Tensor, h_earlier: torch.Tensor | None) -> torch.Tensor:
         if self.A is None:
             return self.phi(self.layer(self.W.weight, self.W.bias, h_own))
         # eq. 3.1: A_c Phi(sum_t V_{t:c} alpha_{t:c} h_t), A with the same padding, kernel and stride as W
         lateral = self.phi(self.lateral(h_earlier))
-        if self.covers_input(self.W.weight, h_own):  # matrix products: two of them, no copy of the large weights
-            out = self.layer(self.W.weight, self.W.bias, h_own) + self.layer(self.A.weight, self.A.bias, lateral)
-        else:  # W h_c + A lateral as one conv over the concatenated inputs: the same sum, one faster conv
-            out = self.layer(torch.cat([self.W.weight, self.A.weight], dim=1), self.W.bias + self.A.bias,
-                             torch.cat([h_own, lateral], dim=1))
-        return self.phi(out)
+        return self.phi(self.layer(self.W.weight, self.W.bias, h_own) + self.layer(self.A.weight, self.A.bias, lateral))
 
 
 class Column(nn.Module):
@@ -219,7 +215,8 @@ class PNN(nn.Module):
     # ----- forward ---------------------------------------------------------------------------------------------
     def _preprocess(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.dtype == torch.uint8:
-            return obs.float().div_(255.0)  # Table 4.2 input: frames scaled to [0, 1]
+            # Table 4.2 input: frames scaled to [0, 1]; channels-last, in which oneDNN's CPU convs run ~2x faster
+            return obs.contiguous(memory_format=torch.channels_last).float().div_(255.0)
         return obs.float()
 
     def _stacked_laterals(self, hiddens: list[list[torch.Tensor]]) -> list[torch.Tensor] | None:

@@ -13,6 +13,7 @@ checkpoints. Defaults are Table 4.1 plus the RLlib Atari PPO settings the thesis
 from __future__ import annotations
 
 import collections
+import ctypes
 import hashlib
 import json
 import math
@@ -213,6 +214,17 @@ class MetricsLog:
         self.file.close()
 
 
+def keep_freed_memory() -> None:
+    """glibc hands large freed blocks back to the OS and page-faults them in again at the next minibatch (~35%
+    of a CPU update here); keep them in the heap instead."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD: serve blocks below 1 GiB from the heap
+        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD: do not return freed heap memory below 1 GiB
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        pass
+
+
 def format_duration(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
@@ -232,6 +244,7 @@ def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
 
 # ----- training -----------------------------------------------------------------------------------------------------
 def train(args: Args) -> dict:
+    keep_freed_memory()
     resume_ckpt = None
     if args.resume:  # everything but the path comes from the interrupted run's checkpoint
         resume_ckpt = load_checkpoint(args.resume)
@@ -391,6 +404,8 @@ def train(args: Args) -> dict:
                                 "charts/game_score": float(episode["score"][i]),
                                 "charts/episodic_length": int(episode["l"][i])})
 
+                rollout_seconds = time.time() - update_start
+
                 # ---- GAE (the frame-cap truncation is treated as an episode end, as in CleanRL)
                 with torch.no_grad():
                     next_value = model(next_obs)[1]
@@ -398,6 +413,8 @@ def train(args: Args) -> dict:
 
                 # ---- PPO update of the trainable column
                 b_obs = obs.reshape(-1, *obs_shape)
+                if b_obs.dim() == 4:  # frames once in channels-last: every minibatch gather then keeps that layout
+                    b_obs = b_obs.contiguous(memory_format=torch.channels_last)
                 b_actions, b_logprobs = actions.reshape(-1), logprobs.reshape(-1)
                 b_old_logits = old_logits.reshape(-1, num_actions)
                 b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
@@ -449,6 +466,7 @@ def train(args: Args) -> dict:
                             epoch_stats["clipfrac"].append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
                             epoch_stats["loss"].append(loss.item())
 
+                sgd_seconds = time.time() - update_start - rollout_seconds
                 # eq. 2.32 on the mean KL of the last epoch (RLlib's sampled KL)
                 measured_kl = float(np.mean(epoch_kls))
                 kl_coeff_used = state["kl_coeff"]
@@ -463,7 +481,8 @@ def train(args: Args) -> dict:
                 update_metrics = {**last_losses, "losses/explained_variance": explained_var,
                                   "ppo/kl": measured_kl, "ppo/kl_coeff": kl_coeff_used,
                                   "charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
-                                  "pnn/column": column, "perf/update_seconds": time.time() - update_start}
+                                  "pnn/column": column, "perf/update_seconds": time.time() - update_start,
+                                  "perf/rollout_seconds": rollout_seconds, "perf/sgd_seconds": sgd_seconds}
                 for name, p in model.columns[-1].named_parameters():
                     if name.endswith("alpha"):
                         for t, a in enumerate(p.detach().cpu().tolist()):

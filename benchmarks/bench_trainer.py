@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from memento_env import MementoBuffer, make_vector_env  # noqa: E402
 from pnn import PNN  # noqa: E402
 from ppo_pnn_memento import Args as TrainArgs  # noqa: E402
-from ppo_pnn_memento import train  # noqa: E402
+from ppo_pnn_memento import keep_freed_memory, train  # noqa: E402
 
 
 @dataclass
@@ -68,7 +68,8 @@ def measure_model_rates(args: Args, num_actions: int) -> tuple[float, float]:
     model = PNN((4, 84, 84), num_actions, 1)
     optimizer = torch.optim.Adam(model.trainable_parameters(), lr=5e-5)
     minibatch = args.num_envs * args.num_steps // args.num_minibatches
-    obs = torch.randint(0, 256, (minibatch, 4, 84, 84), dtype=torch.uint8)
+    # frames stored channels-last, as the trainer keeps its batch
+    obs = torch.randint(0, 256, (minibatch, 4, 84, 84), dtype=torch.uint8).contiguous(memory_format=torch.channels_last)
     actions = torch.randint(0, num_actions, (minibatch,))
 
     def fwd_bwd():
@@ -118,6 +119,7 @@ def steady_sps(run_dir: Path, batch_size: int) -> float:
 
 
 def main(args: Args) -> None:
+    keep_freed_memory()  # the trainer's allocator setting, so that the bound's rates are measured like it runs
     print(f"machine: {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads")
     env_rate = measure_env_rate(args)
     envs = make_vector_env(args.env_id, 1, seed=0)

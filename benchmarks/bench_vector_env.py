@@ -3,7 +3,7 @@ AtariVectorEnv (same 84x84 gray stack-4 deepmind settings, no restore) and gymna
 gymnasium's AtariPreprocessing + FrameStackObservation. Random actions; every env is built and warmed before any
 timing, then the timed runs are interleaved over `rounds` so background load hits all of them alike.
 
-    /work/venv/bin/python benchmarks/bench_vector_env.py --num-envs 50 --steps 300 --rounds 2
+    python benchmarks/bench_vector_env.py --num-envs 50 --steps 300 --rounds 2
 """
 
 from __future__ import annotations

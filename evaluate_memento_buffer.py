@@ -1,0 +1,800 @@
+"""evaluate_memento_buffer.py — stage 2 of Memento-PNN: evaluate one PNN column on full games and write the
+Memento buffer that the next column trains from (thesis Sec. 3.2.2 and 3.3.1, eqs. 3.2-3.3).
+
+    python evaluate_memento_buffer.py --checkpoint runs/base/checkpoint.pt --output runs/base/buffer.npz
+    python evaluate_memento_buffer.py --checkpoint runs/col2/checkpoint.pt --column 2 \
+        --memento-buffer runs/base/buffer.npz --output runs/col2/buffer.npz
+    # scale-out: N independent jobs (e.g. a SLURM array), then one merge
+    python evaluate_memento_buffer.py --checkpoint ... --num-shards 4 --shard-index $i --output shard$i.npz
+    python evaluate_memento_buffer.py --merge shard0.npz shard1.npz shard2.npz shard3.npz --output buffer.npz
+
+What is recorded. Episodes are full games (no EpisodicLife termination, raw unclipped rewards); one ends at game
+over or at the frame cap. For episode i with running return R_i(t) since its start state (eq. 3.2), the saved
+Memento state is the earliest state with R_i(t) = R_i,max (eq. 3.3). States are cloned only when R_i(t) rises
+strictly above the episode's maximum so far (one `clone_states` call per step for all rising envs). R_i(0) is the
+start state's own return (0 unless the reset's no-ops scored), so an episode that never rises keeps its start
+state ("max at step 0": a state that carries no progress; the summary counts them). The state after an episode's
+final step (game over, or the frame cap) cannot be kept: the vector env has already reset that game (SAME_STEP
+autoreset), and a game-over state is no start state anyway. So R_max is taken over the states the game can
+continue from; a reward on the very last step counts for the episode's score but not for R_max.
+
+Episode accounting and sharding (why a merged buffer equals the unsharded one). Every episode has a global
+index e = 0..num_episodes-1, and everything that shapes its trajectory is a function of (seed, e) alone, never of
+the env slot it happens to run on or of which other episodes run beside it:
+  - its start state is the state after the (e+1)-th real reset of a one-game "start-state stream" (an in-process
+    memento_env vector env built with --seed, and with --memento-buffer when given): a fresh game with its seeded
+    no-ops/FIRE, or a uniformly sampled state of the earlier buffer with memento_env's own Memento-reset
+    bookkeeping. The evaluator restores it into whichever env slot is free (`restore_states`);
+  - its exploration noise (epsilon draws, random actions, --sample draws) comes from its own generator, seeded
+    from (seed, e);
+  - the policy is evaluated on every slot of an env group at each step (idle slots included), so the inference
+    batch size never changes; with the same --num-envs, --env-groups and device the logits are bit-identical
+    (on CPU a batched conv can round differently for another batch size, ~1e-9, which could flip an argmax tie).
+Shard i of N evaluates the episodes with e % N == i; rows of every file are sorted by e, and the per-episode
+statistics travel in the metadata, so `--merge` rebuilds exactly the unsharded buffer and summary.
+
+Interrupts (Ctrl-C / SIGTERM). The evaluator stops, and if any episode has finished, writes the finished episodes
+to `<output stem>.partial.npz` (+ `.partial.summary.json`) with `partial: true` in the provenance, after the same
+restore-fidelity check; it never writes the --output path itself, so a pipeline that waits for the output never
+picks up an incomplete buffer. It exits with code 130. `--merge` refuses partial files.
+
+Outputs. The buffer in memento_env's format (atomic write; provenance: checkpoint path + sha256, column, policy,
+seed, episodes, shard, source buffer path + sha256, created_at, and per-episode statistics) and
+`<output stem>.summary.json` (score mean/median/min/max/std, R_max percentiles, truncated episodes, episodes with
+the max at step 0). Bad input (checkpoint, column, buffer of another game, unwritable output, epsilon, shard)
+stops with a one-line `error: ...` before any work and leaves no output file.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import math
+import os
+import signal
+import sys
+import tempfile
+import threading
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import tyro
+
+import memento_env
+from memento_env import MementoBuffer, check_restore_fidelity, check_same_game, make_vector_env
+from pnn import PNN, load_checkpoint
+
+TOOL = "evaluate_memento_buffer.py"
+MAX_EPSILON = 0.002  # Sec. 3.3.1: epsilon-greedy with a very small epsilon < 0.002
+UNIFORM_BLOCK = 1024  # exploration uniforms drawn per episode generator call (per-episode streams, vectorised use)
+_signals_received: list[int] = []  # signals caught by main() while evaluating
+# settings that decide which episodes a buffer holds; shards must agree on all of them to be merged
+SETTING_KEYS = ("env_id", "checkpoint_sha256", "column", "policy", "epsilon", "seed", "num_episodes",
+                "max_episode_frames", "source_buffer_sha256", "num_shards")
+
+
+class EvaluatorError(ValueError):
+    """Bad input to the evaluator (one line naming the file or flag and what was expected)."""
+
+
+@dataclass
+class Args:
+    checkpoint: str | None = None
+    """checkpoint (.pt) written by ppo_pnn_memento.py; its "env" entry names the game"""
+    column: int | None = None
+    """PNN column to evaluate, numbered from 1 (default: the checkpoint's last column)"""
+    num_episodes: int = 1000
+    """episodes to play = Memento states to record (Sec. 3.3.1: at least 1000 for a diverse start distribution)"""
+    epsilon: float = 0.001
+    """epsilon-greedy: argmax of the logits w.p. 1-epsilon, a uniform random action otherwise (must be < 0.002)"""
+    allow_large_epsilon: bool = False
+    """allow --epsilon >= 0.002 (not the thesis's evaluation; for tests and experiments)"""
+    sample: bool = False
+    """sample actions from the policy's Categorical instead of epsilon-greedy (--epsilon is then not used)"""
+    num_envs: int = 16
+    """games played in parallel; keep it (and --env-groups) fixed across shards for bit-identical logits"""
+    env_groups: int = 2
+    """split the games into this many vector envs that step concurrently, so the forward pass of one group
+    overlaps the emulation of the others (1: step and infer in turn)"""
+    seed: int = 1
+    """seed of the episodes' start states and exploration noise (episode e depends on (seed, e) only)"""
+    max_episode_frames: int = 108_000
+    """frame cap per episode in emulator frames (108,000 = 30 min of play); the episode is truncated there"""
+    memento_buffer: str | None = None
+    """earlier Memento buffer (.npz): every episode starts from a uniformly sampled state of it (column >= 2)"""
+    output: str | None = None
+    """where to write the Memento buffer (.npz); the summary goes to <stem>.summary.json beside it"""
+    device: str = "auto"
+    """torch device for inference: auto (cuda if available, else cpu), cpu, cuda, cuda:1, ..."""
+    num_shards: int = 1
+    """split the episodes into this many disjoint shards (separate jobs), joined later with --merge"""
+    shard_index: int = 0
+    """which shard this job evaluates, 0..num_shards-1 (episodes e with e % num_shards == shard_index)"""
+    merge: tuple[str, ...] = ()
+    """merge these shard buffers (all shards of one run) into --output instead of evaluating"""
+    fidelity_states: int = 8
+    """states restored into two emulators by the restore-fidelity check before writing"""
+    torch_threads: int = 1
+    """torch intra-op threads for inference (0: torch's default). 1 is fastest beside the env's worker
+    processes on a small CPU: several OpenMP threads on busy cores spin and slow every forward pass down"""
+    progress_interval_s: float | None = None
+    """seconds between progress lines on stderr (default: 1 on a terminal, 30 in a log file)"""
+
+
+# ----- small helpers ------------------------------------------------------------------------------------------
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Temp file in the same folder, then os.replace: readers never see a torn file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the permissions open() would
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def summary_path(output: str | Path) -> Path:
+    return Path(output).with_suffix(".summary.json")
+
+
+def partial_path(output: str | Path) -> Path:
+    return Path(output).with_suffix(".partial.npz")
+
+
+def check_output_path(output: str | None, flag: str = "--output") -> Path:
+    """The output must be a writable .npz path in an existing folder (checked by creating a temp file there)."""
+    if not output:
+        raise EvaluatorError(f"{flag} is missing, expected a path ending in .npz")
+    path = Path(output)
+    if path.suffix != ".npz":
+        raise EvaluatorError(f"{flag} {output}: expected a path ending in .npz")
+    if path.is_dir():
+        raise EvaluatorError(f"{flag} {output}: is a directory, expected a file path ending in .npz")
+    folder = path.parent
+    if not folder.is_dir():
+        raise EvaluatorError(f"{flag} {output}: folder {folder} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".probe")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise EvaluatorError(f"{flag} {output}: folder {folder} is not writable ({e.strerror})") from None
+    return path
+
+
+def shard_episodes(num_episodes: int, num_shards: int, shard_index: int) -> list[int]:
+    """Global episode indices of one shard: a disjoint, reproducible share (e % num_shards == shard_index)."""
+    return [e for e in range(num_episodes) if e % num_shards == shard_index]
+
+
+def episode_rng(seed: int, episode: int) -> np.random.Generator:
+    # exploration noise of episode e: its own stream from (seed, e), independent of slot and shard
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(entropy=int(seed), spawn_key=(int(episode),))))
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise EvaluatorError(f"--device {device!r}: expected auto, cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise EvaluatorError(f"--device {device}: CUDA is not available on this machine")
+    return dev
+
+
+# ----- start states: one deterministic stream, indexed by the global episode number -----------------------------
+class StartStates:
+    """Episode e starts in the state reached after the (e+1)-th real reset of env 0 of a one-game, in-process
+    memento_env vector env built with `seed` (and the earlier buffer, if any). Real resets are memento_env's
+    own: a fresh game with seeded no-ops and FIRE, or a Memento reset (uniformly sampled buffer state, episode
+    return 0, start score = the state's score). Episodes must be requested in increasing order; skipped episodes
+    (other shards') still advance the stream, so every shard sees the same state for the same e."""
+
+    def __init__(self, env_id: str, seed: int, memento_buffer: str | None, env_kwargs: dict):
+        self.env = make_vector_env(env_id, 1, seed, memento_buffer=memento_buffer, num_workers=0, **env_kwargs)
+        self.next_episode = 0
+
+    def get(self, episode: int) -> dict:
+        if episode < self.next_episode:
+            raise RuntimeError(f"start states requested out of order: {episode} after {self.next_episode - 1}")
+        while self.next_episode <= episode:
+            self.env.reset()
+            self.next_episode += 1
+        return self.env.clone_states([0])[0]
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# ----- the evaluation loop (eqs. 3.2-3.3) -----------------------------------------------------------------------
+@dataclass
+class EpisodeResult:
+    episode: int  # global episode index e
+    start_state: dict  # state the episode started from
+    memento_state: dict  # eq. 3.3: the earliest state with R(t) = R_max
+    max_return: float  # eq. 3.2: R_max = max_t R(t) over the states the game can continue from
+    max_agent_step: int  # agent steps from the start state to the Memento state (0 = the start state itself)
+    episode_return: float  # R at the episode's end (return since the start state)
+    score: float  # game score at the end = start state's score + return
+    start_game_score: float
+    agent_steps: int  # agent steps played in this episode
+    frames: int  # emulator frames played in this episode
+    truncated: bool  # ended by the frame cap, not by game over
+    actions: list[int] | None = None  # the trajectory (only with record_trajectories=True; for tests)
+    rewards: list[float] | None = None
+
+
+@dataclass
+class LoopStats:
+    agent_steps: int = 0  # agent steps of episodes being evaluated (idle slots not counted)
+    env_steps: int = 0  # vector-env steps (each is num_envs agent steps of work)
+    wall_s: float = 0.0
+    interrupted: bool = False
+
+
+def select_actions(logits: torch.Tensor, u_explore: np.ndarray, u_action: np.ndarray, epsilon: float,
+                   sample: bool) -> np.ndarray:
+    """Epsilon-greedy (argmax w.p. 1-eps, else uniform) or a Categorical draw, from per-episode uniforms."""
+    num_actions = logits.shape[1]
+    if sample:
+        probs = torch.softmax(logits.float(), dim=1).double().cpu().numpy()
+        cdf = np.cumsum(probs, axis=1)
+        # inverse-CDF draw from the Categorical with the episode's own uniform
+        return np.minimum((cdf < u_action[:, None] * cdf[:, -1:]).sum(axis=1), num_actions - 1)
+    greedy = logits.argmax(dim=1).cpu().numpy()
+    random_actions = np.minimum((u_action * num_actions).astype(np.int64), num_actions - 1)
+    return np.where(u_explore < epsilon, random_actions, greedy)
+
+
+class Progress:
+    """One status line on stderr, at most every `interval_s` (1 s on a terminal, 30 s in a log file)."""
+
+    def __init__(self, total: int, enabled: bool = True, interval_s: float | None = None):
+        self.total, self.enabled = total, enabled
+        self.tty = sys.stderr.isatty()
+        self.interval_s = (1.0 if self.tty else 30.0) if interval_s is None else float(interval_s)
+        self.start = self.last = time.perf_counter()
+
+    def update(self, done: int, score_sum: float, agent_steps: int, force: bool = False) -> None:
+        now = time.perf_counter()
+        if not self.enabled or (not force and now - self.last < self.interval_s):
+            return
+        self.last = now
+        elapsed = max(now - self.start, 1e-9)
+        mean = f"{score_sum / done:.1f}" if done else "-"
+        eta = "?" if not done else str(datetime.timedelta(seconds=round(elapsed * (self.total - done) / done)))
+        line = (f"episodes {done}/{self.total} | mean score {mean} | {agent_steps / elapsed:,.0f} agent steps/s | "
+                f"ETA {eta}")
+        print(("\r" + line + " " * 4) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr,
+              flush=True)
+
+    def finish(self) -> None:
+        if self.enabled and self.tty:
+            print(file=sys.stderr, flush=True)
+
+
+class EnvGroup:
+    """One vector env and the per-slot bookkeeping of the episodes running on it (eqs. 3.2-3.3)."""
+
+    def __init__(self, envs, seed: int, record_trajectories: bool):
+        n = self.n = envs.num_envs
+        self.envs, self.seed, self.record = envs, seed, record_trajectories
+        self.obs: np.ndarray | None = None
+        self.actions = np.zeros(n, np.int64)
+        self.episode = np.full(n, -1, np.int64)  # global episode index per env slot, -1 = idle
+        self.ret = np.zeros(n)  # eq. 3.2: R(t), the return since the episode's start state
+        self.max_ret = np.zeros(n)  # eq. 3.2: max of R over the episode so far
+        self.max_step = np.zeros(n, np.int64)  # agent step of the first state reaching max_ret (eq. 3.3)
+        self.steps = np.zeros(n, np.int64)
+        self.u_explore = np.zeros((n, UNIFORM_BLOCK))  # per-episode uniforms: exploration coin
+        self.u_action = np.zeros((n, UNIFORM_BLOCK))  # per-episode uniforms: random action / Categorical draw
+        self.u_next = np.zeros(n, np.int64)
+        self.rngs: list[np.random.Generator | None] = [None] * n
+        self.start: list[dict | None] = [None] * n
+        self.memento: list[dict | None] = [None] * n
+        self.traj_actions: list[list[int]] = [[] for _ in range(n)]
+        self.traj_rewards: list[list[float]] = [[] for _ in range(n)]
+
+    @property
+    def active(self) -> np.ndarray:
+        return self.episode >= 0
+
+    def _refill(self, k: int) -> None:
+        self.u_explore[k] = self.rngs[k].random(UNIFORM_BLOCK)
+        self.u_action[k] = self.rngs[k].random(UNIFORM_BLOCK)
+        self.u_next[k] = 0
+
+    def begin(self, slots: list[int], queue: list[int], start_states: StartStates) -> None:
+        """Put the next queued episodes on `slots` (one restore_states call) and write their first obs."""
+        slots = slots[:len(queue)]
+        if not slots:
+            return
+        states = []
+        for k in slots:
+            e = queue.pop()
+            s = start_states.get(e)
+            # R_max starts at the start state: an episode that never rises keeps it ("max at step 0")
+            self.episode[k], self.start[k], self.memento[k] = e, s, s
+            self.ret[k] = self.max_ret[k] = float(s["episode_return"])
+            self.max_step[k] = self.steps[k] = 0
+            self.rngs[k] = episode_rng(self.seed, e)
+            self._refill(k)
+            self.traj_actions[k], self.traj_rewards[k] = [], []
+            states.append(s)
+        self.obs[slots] = self.envs.restore_states(slots, states)
+
+    def choose(self, model: PNN, column: int, device: torch.device, epsilon: float, sample: bool) -> None:
+        with torch.inference_mode():
+            # every slot, idle ones included: a fixed batch size keeps the logits bit-reproducible
+            logits, _ = model(torch.from_numpy(self.obs).to(device), column)
+        active = self.active
+        for k in np.flatnonzero(active & (self.u_next >= UNIFORM_BLOCK)):
+            self._refill(int(k))
+        ar, at = np.arange(self.n), np.minimum(self.u_next, UNIFORM_BLOCK - 1)
+        self.actions = select_actions(logits, self.u_explore[ar, at], self.u_action[ar, at], epsilon, sample)
+        self.u_next[active] += 1
+
+    def record_step(self, out, queue: list[int], start_states: StartStates) -> tuple[list[EpisodeResult], int]:
+        """Bookkeeping after one vector-env step: R(t), clones on a strict rise, finished episodes, new ones."""
+        obs, rewards, terminated, truncated, infos = out
+        self.obs = obs
+        active = self.active
+        self.steps[active] += 1
+        self.ret[active] += rewards[active]
+        if self.record:
+            for k in np.flatnonzero(active):
+                self.traj_actions[k].append(int(self.actions[k]))
+                self.traj_rewards[k].append(float(rewards[k]))
+        ended = np.asarray(infos["_episode"], bool) & active if "episode" in infos else np.zeros(self.n, bool)
+        # eq. 3.3: clone only when R(t) strictly exceeds the max so far, so the kept state is the earliest one;
+        # an env whose game just ended has already been reset (SAME_STEP), so its final state is not a candidate
+        rising = np.flatnonzero(active & ~ended & (self.ret > self.max_ret))
+        if len(rising):
+            for k, s in zip(rising, self.envs.clone_states(rising.tolist())):
+                self.memento[k], self.max_ret[k], self.max_step[k] = s, self.ret[k], self.steps[k]
+        finished = []
+        for k in np.flatnonzero(ended):
+            ep = infos["episode"]
+            if abs(float(ep["r"][k]) - self.ret[k]) > 1e-6:
+                raise RuntimeError(f"episode {self.episode[k]}: env return {ep['r'][k]} != summed rewards "
+                                   f"{self.ret[k]} (memento_env bookkeeping mismatch)")
+            start = self.start[k]
+            finished.append(EpisodeResult(
+                episode=int(self.episode[k]), start_state=start, memento_state=self.memento[k],
+                max_return=float(self.max_ret[k]), max_agent_step=int(self.max_step[k]),
+                episode_return=float(ep["r"][k]), score=float(ep["score"][k]),
+                start_game_score=float(start["start_game_score"]), agent_steps=int(self.steps[k]),
+                frames=int(ep["frames"][k]) - int(start["frame"]),
+                truncated=bool(truncated[k] and not terminated[k]),
+                actions=self.traj_actions[k] if self.record else None,
+                rewards=self.traj_rewards[k] if self.record else None))
+            self.episode[k], self.start[k], self.memento[k], self.rngs[k] = -1, None, None, None
+        if finished:
+            self.begin(np.flatnonzero(ended).tolist(), queue, start_states)
+        return finished, int(active.sum())
+
+
+def run_episodes(envs, model: PNN, column: int, episodes: list[int], start_states: StartStates, *, seed: int,
+                 epsilon: float, sample: bool, device: torch.device, record_trajectories: bool = False,
+                 progress: Progress | None = None,
+                 should_stop: Callable[[], bool] | None = None) -> tuple[list[EpisodeResult], LoopStats]:
+    """Play `episodes` (global indices, increasing) with column `column` (0-based) on one vector env or a list of
+    them (env groups) and return one EpisodeResult per finished episode, sorted by episode index.
+
+    With several groups, each group's `step` runs in a helper thread (the env's worker processes do the work)
+    while the main thread does the bookkeeping and inference of whichever group finished stepping first: the
+    forward pass of one group overlaps the emulation of the others. Which slot an episode lands on varies with
+    timing; its trajectory does not (see the module docstring). Ctrl-C (or should_stop()) ends the loop early
+    with the episodes finished so far and stats.interrupted = True."""
+    groups = [EnvGroup(e, seed, record_trajectories) for e in (envs if isinstance(envs, (list, tuple)) else [envs])]
+    queue = list(episodes)[::-1]  # pop() gives the next episode in increasing order
+    results: list[EpisodeResult] = []
+    stats = LoopStats()
+    score_sum = 0.0
+    t0 = time.perf_counter()
+    pool = ThreadPoolExecutor(max_workers=len(groups), thread_name_prefix="env-step") if len(groups) > 1 else None
+    pending: dict = {}  # future -> group
+
+    def submit(g: EnvGroup) -> None:
+        g.choose(model, column, device, epsilon, sample)
+        if pool is None:
+            fut: Future = Future()
+            fut.set_result(g.envs.step(g.actions))
+        else:
+            fut = pool.submit(g.envs.step, g.actions)
+        pending[fut] = g
+
+    try:
+        for g in groups:
+            g.obs, _ = g.envs.reset()
+            g.begin(list(range(g.n)), queue, start_states)
+        for g in groups:
+            if g.active.any():
+                submit(g)
+        while pending:
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for fut in done:
+                g = pending.pop(fut)
+                finished, stepped = g.record_step(fut.result(), queue, start_states)
+                stats.env_steps += 1
+                stats.agent_steps += stepped
+                results.extend(finished)
+                score_sum += sum(r.score for r in finished)
+                if should_stop is not None and should_stop():
+                    raise KeyboardInterrupt
+                if g.active.any():  # a group with only idle slots stops stepping
+                    submit(g)
+            if progress is not None:
+                progress.update(len(results), score_sum, stats.agent_steps)
+    except KeyboardInterrupt:
+        stats.interrupted = True
+    except memento_env.WorkerError:
+        if _signals_received:  # a terminal's Ctrl-C also reaches the workers, which may exit before we notice
+            stats.interrupted = True
+        else:
+            raise
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)  # steps in flight finish before the envs are closed
+    stats.wall_s = time.perf_counter() - t0
+    if progress is not None:
+        progress.update(len(results), score_sum, stats.agent_steps, force=True)
+        progress.finish()
+    results.sort(key=lambda r: r.episode)
+    return results, stats
+
+
+# ----- provenance, summary, writing ------------------------------------------------------------------------------
+def episode_table(results: list[EpisodeResult]) -> dict:
+    """Per-episode statistics stored in the provenance (so a merge can rebuild the summary)."""
+    return {"index": [r.episode for r in results], "score": [r.score for r in results],
+            "return": [r.episode_return for r in results], "max_return": [r.max_return for r in results],
+            "max_agent_step": [r.max_agent_step for r in results], "agent_steps": [r.agent_steps for r in results],
+            "frames": [r.frames for r in results], "truncated": [r.truncated for r in results],
+            "start_game_score": [r.start_game_score for r in results]}
+
+
+def _stats(values) -> dict:
+    v = np.asarray(values, np.float64)
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "min": float(v.min()), "max": float(v.max()),
+            "std": float(v.std())}
+
+
+def make_summary(provenance: dict, buffer_path: str | Path) -> dict:
+    table = provenance["episodes"]
+    max_returns = np.asarray(table["max_return"], np.float64)
+    percentiles = (0, 5, 25, 50, 75, 95, 100)
+    return {
+        "buffer": str(buffer_path), "env_id": provenance["env_id"], "checkpoint": provenance["checkpoint"],
+        "column": provenance["column"], "policy": provenance["policy"], "epsilon": provenance["epsilon"],
+        "seed": provenance["seed"], "partial": provenance["partial"], "num_shards": provenance["num_shards"],
+        "shard_index": provenance["shard_index"], "episodes": len(table["index"]),
+        "score": _stats(table["score"]), "return": _stats(table["return"]),
+        "max_return": {**_stats(max_returns),
+                       **{f"p{p}": float(np.percentile(max_returns, p)) for p in percentiles}},
+        "start_game_score": _stats(table["start_game_score"]),
+        "agent_steps": {**_stats(table["agent_steps"]), "total": int(np.sum(table["agent_steps"]))},
+        "episodes_truncated": int(np.sum(table["truncated"])),
+        "max_frames": provenance["max_episode_frames"],
+        "episodes_max_at_step_0": int(np.sum(np.asarray(table["max_agent_step"]) == 0)),
+    }
+
+
+def format_summary(summary: dict) -> str:
+    s, m = summary["score"], summary["max_return"]
+    return "\n".join([
+        f"{summary['env_id']} column {summary['column']} ({summary['policy']}"
+        f"{'' if summary['policy'] == 'sample' else ' ' + str(summary['epsilon'])}), "
+        f"{summary['episodes']} episodes{' (PARTIAL)' if summary['partial'] else ''}",
+        f"  game score: mean {s['mean']:.1f}  median {s['median']:.1f}  min {s['min']:.1f}  max {s['max']:.1f}  "
+        f"std {s['std']:.1f}",
+        f"  R_max: p5 {m['p5']:.1f}  p25 {m['p25']:.1f}  p50 {m['p50']:.1f}  p75 {m['p75']:.1f}  p95 {m['p95']:.1f}",
+        f"  truncated at {summary['max_frames']:,} frames: {summary['episodes_truncated']}   "
+        f"max at step 0 (start state kept): {summary['episodes_max_at_step_0']}",
+    ])
+
+
+def write_outputs(buffer: MementoBuffer, path: Path) -> dict:
+    """Buffer first (atomic, memento_env format), then the JSON summary beside it (atomic)."""
+    buffer.save(path)
+    summary = make_summary(buffer.metadata["provenance"], path)
+    atomic_write_text(summary_path(path), json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    return summary
+
+
+def build_buffer(results: list[EpisodeResult], env_info: dict, provenance: dict) -> MementoBuffer:
+    provenance = {**provenance, "episodes": episode_table(results)}
+    return MementoBuffer.from_states([r.memento_state for r in results], [r.max_return for r in results],
+                                     env_info, provenance)
+
+
+# ----- setup: everything that can be wrong is checked here, before any episode ---------------------------------
+@dataclass
+class Setup:
+    args: Args
+    ckpt_path: Path
+    output: Path
+    env_id: str
+    env_info: dict
+    env_kwargs: dict
+    model: PNN
+    column: int  # 1-based
+    device: torch.device
+    episodes: list[int]
+    provenance: dict = field(default_factory=dict)
+
+
+def prepare(args: Args) -> Setup:
+    """Validate every input and load the model; raises a one-line ValueError subclass on bad input."""
+    if args.num_episodes < 1:
+        raise EvaluatorError(f"--num-episodes is {args.num_episodes}, expected >= 1")
+    if args.num_envs < 1:
+        raise EvaluatorError(f"--num-envs is {args.num_envs}, expected >= 1")
+    if args.env_groups < 1:
+        raise EvaluatorError(f"--env-groups is {args.env_groups}, expected >= 1")
+    if args.max_episode_frames < 1:
+        raise EvaluatorError(f"--max-episode-frames is {args.max_episode_frames}, expected >= 1")
+    if not 0.0 <= args.epsilon <= 1.0 or math.isnan(args.epsilon):
+        raise EvaluatorError(f"--epsilon is {args.epsilon}, expected a probability in [0, 1]")
+    if args.epsilon >= MAX_EPSILON and not args.allow_large_epsilon:
+        raise EvaluatorError(f"--epsilon is {args.epsilon}, expected < {MAX_EPSILON} (thesis Sec. 3.3.1); pass "
+                             f"--allow-large-epsilon to override")
+    if args.num_shards < 1:
+        raise EvaluatorError(f"--num-shards is {args.num_shards}, expected >= 1")
+    if not 0 <= args.shard_index < args.num_shards:
+        raise EvaluatorError(f"--shard-index is {args.shard_index}, expected 0..{args.num_shards - 1} "
+                             f"(--num-shards {args.num_shards})")
+    if args.num_shards > args.num_episodes:
+        raise EvaluatorError(f"--num-shards is {args.num_shards}, expected <= --num-episodes ({args.num_episodes})")
+    if not args.checkpoint:
+        raise EvaluatorError("--checkpoint is missing, expected a checkpoint .pt written by ppo_pnn_memento.py")
+    output = check_output_path(args.output)
+    device = resolve_device(args.device)
+
+    ckpt_path = Path(args.checkpoint)
+    ckpt = load_checkpoint(ckpt_path)  # CheckpointError one-liners: missing, unreadable, wrong format
+    env_info = ckpt.get("env")
+    if not isinstance(env_info, dict) or not isinstance(env_info.get("env_id"), str):
+        raise EvaluatorError(f"{ckpt_path}: field 'env' is missing or not an env_info dict, expected the training "
+                             f"env's env_info (env_id, num_actions, preprocessing)")
+    env_id = env_info["env_id"]
+    memento_env.atari_spec(env_id)  # EnvError unless an ale-py Atari id (states are cloned/restored)
+    arch = ckpt["model"]["architecture"]
+    num_columns = int(arch.get("num_columns", 0))
+    column = num_columns if args.column is None else args.column
+    if not 1 <= column <= num_columns:
+        raise EvaluatorError(f"{ckpt_path}: --column {column} does not exist, expected 1..{num_columns} (the "
+                             f"checkpoint has {num_columns} column(s))")
+    model = PNN.from_checkpoint(ckpt, expect={"num_actions": env_info.get("num_actions")})
+    preprocessing = env_info.get("preprocessing") or {}
+    env_kwargs = {"episodic_life": False, "clip_rewards": False,  # full games, raw scores (Sec. 3.3.1)
+                  "max_episode_frames": args.max_episode_frames,
+                  "noop_max": int(preprocessing.get("noop_max", 30)),
+                  "frame_skip": int(preprocessing.get("frame_skip", 4))}
+    # the env this checkpoint was trained on, as memento_env would build it now
+    check_same_game(env_info, memento_env.atari_env_info(memento_env.atari_spec(env_id), env_kwargs["frame_skip"],
+                                                         env_kwargs["noop_max"]), f"{ckpt_path} (field 'env')")
+
+    source = {"source_buffer": None, "source_buffer_sha256": None}
+    if args.memento_buffer is not None:
+        if Path(args.memento_buffer).resolve() == output.resolve():
+            raise EvaluatorError(f"--output {output}: is the --memento-buffer itself, expected a new path")
+        buf = MementoBuffer.load(args.memento_buffer, expect_env_info=env_info)  # other game -> one-line error
+        check_same_game(env_info, buf.metadata, f"--memento-buffer {args.memento_buffer}")
+        source = {"source_buffer": str(Path(args.memento_buffer).resolve()),
+                  "source_buffer_sha256": sha256_file(args.memento_buffer)}
+
+    episodes = shard_episodes(args.num_episodes, args.num_shards, args.shard_index)
+    provenance = {
+        "tool": TOOL, "env_id": env_id, "checkpoint": str(ckpt_path.resolve()),
+        "checkpoint_sha256": sha256_file(ckpt_path), "column": column,
+        "policy": "sample" if args.sample else "epsilon-greedy", "epsilon": None if args.sample else args.epsilon,
+        "seed": args.seed, "num_episodes": args.num_episodes, "max_episode_frames": args.max_episode_frames,
+        "num_shards": args.num_shards, "shard_index": args.shard_index, **source,
+        "num_envs": args.num_envs, "env_groups": len(group_sizes(args.num_envs, args.env_groups)),
+        "device": str(device), "partial": False,
+    }
+    return Setup(args=args, ckpt_path=ckpt_path, output=output, env_id=env_id, env_info=env_info,
+                 env_kwargs=env_kwargs, model=model, column=column, device=device, episodes=episodes,
+                 provenance=provenance)
+
+
+def group_sizes(num_envs: int, env_groups: int) -> list[int]:
+    """Split the slots into at most `env_groups` vector envs of near-equal size (each a fixed inference batch)."""
+    g = max(1, min(env_groups, num_envs))
+    return [num_envs // g + (i < num_envs % g) for i in range(g)]
+
+
+def make_envs(setup: Setup):
+    """The evaluation env groups and the start-state stream; all checked against the checkpoint's env_info."""
+    a = setup.args
+    sizes = group_sizes(a.num_envs, a.env_groups)
+    cpus = os.cpu_count() or 1
+    groups = []
+    try:
+        for g, size in enumerate(sizes):
+            # worker processes split between the groups; the env's seed is irrelevant (start states are restored)
+            groups.append(make_vector_env(setup.env_id, size, a.seed + g, memento_buffer=a.memento_buffer,
+                                          num_workers=max(1, min(size, cpus // len(sizes))), **setup.env_kwargs))
+            check_same_game(setup.env_info, groups[-1].env_info, f"{setup.ckpt_path} (field 'env') vs the built env")
+        if tuple(groups[0].single_observation_space.shape) != tuple(setup.model.obs_shape):
+            raise EvaluatorError(f"{setup.ckpt_path}: model obs_shape {setup.model.obs_shape}, expected the env's "
+                                 f"{tuple(groups[0].single_observation_space.shape)}")
+        starts = StartStates(setup.env_id, a.seed, a.memento_buffer, setup.env_kwargs)
+    except BaseException:
+        for envs in groups:
+            envs.close()
+        raise
+    return groups, starts
+
+
+def evaluate(setup: Setup, record_trajectories: bool = False, progress: bool = True,
+             should_stop: Callable[[], bool] | None = None) -> tuple[list[EpisodeResult], LoopStats]:
+    if setup.args.torch_threads > 0:
+        torch.set_num_threads(setup.args.torch_threads)
+    model = setup.model.to(setup.device).eval()
+    groups, starts = make_envs(setup)
+    try:
+        return run_episodes(groups, model, setup.column - 1, setup.episodes, starts, seed=setup.args.seed,
+                            epsilon=setup.args.epsilon, sample=setup.args.sample, device=setup.device,
+                            record_trajectories=record_trajectories,
+                            progress=Progress(len(setup.episodes), progress, setup.args.progress_interval_s),
+                            should_stop=should_stop)
+    finally:
+        starts.close()
+        for envs in groups:
+            envs.close()
+
+
+def finish(setup: Setup, results: list[EpisodeResult], stats: LoopStats) -> tuple[Path, dict] | None:
+    """Restore-fidelity check, then write the buffer + summary (to the .partial path after an interrupt)."""
+    if not results:
+        return None
+    partial = stats.interrupted or len(results) < len(setup.episodes)
+    path = partial_path(setup.output) if partial else setup.output
+    states = [r.memento_state for r in results]
+    # refuse states that do not replay identically in another emulator (message names the game)
+    check_restore_fidelity(setup.env_id, states, seed=setup.args.seed, max_states=setup.args.fidelity_states,
+                           frame_skip=setup.env_kwargs["frame_skip"])
+    created_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    provenance = {**setup.provenance, "partial": partial, "created_at": created_at,
+                  "wall_s": round(stats.wall_s, 3), "agent_steps_per_s": round(stats.agent_steps / max(stats.wall_s,
+                                                                                                    1e-9), 1)}
+    buffer = build_buffer(results, setup.env_info, provenance)
+    summary = write_outputs(buffer, path)
+    if not partial:  # a complete buffer supersedes what an earlier interrupted run of this output left
+        for stale in (partial_path(path), summary_path(partial_path(path))):
+            stale.unlink(missing_ok=True)
+    return path, summary
+
+
+# ----- merge -----------------------------------------------------------------------------------------------------
+def merge_buffers(paths: list[str], output: str) -> tuple[Path, dict]:
+    """Join all shards of one run into the buffer the unsharded run would have written."""
+    out = check_output_path(output)
+    if len(paths) < 1:
+        raise EvaluatorError("--merge needs at least one shard buffer")
+    loaded = []
+    for p in paths:
+        if Path(p).resolve() == out.resolve():
+            raise EvaluatorError(f"--output {output}: is one of the --merge inputs, expected a new path")
+        buf = MementoBuffer.load(p)
+        prov = buf.metadata["provenance"]
+        if prov.get("tool") != TOOL or "episodes" not in prov:
+            raise EvaluatorError(f"{p}: field 'metadata.provenance.tool' is {prov.get('tool')!r}, expected {TOOL!r} "
+                                 f"(a shard written by the evaluator)")
+        if prov.get("partial"):
+            raise EvaluatorError(f"{p}: field 'metadata.provenance.partial' is true, expected a complete shard")
+        loaded.append((p, buf, prov))
+    p0, b0, prov0 = loaded[0]
+    for p, buf, prov in loaded[1:]:
+        check_same_game(b0.metadata, buf.metadata, p)
+        for key in SETTING_KEYS:
+            if prov.get(key) != prov0.get(key):
+                raise EvaluatorError(f"{p}: field 'metadata.provenance.{key}' is {prov.get(key)!r}, expected "
+                                     f"{prov0.get(key)!r} (as in {p0}): shards of different runs")
+    num_shards = int(prov0["num_shards"])
+    seen = {}
+    for p, _, prov in loaded:
+        i = int(prov["shard_index"])
+        if i in seen:
+            raise EvaluatorError(f"{p}: field 'metadata.provenance.shard_index' is {i}, also in {seen[i]}")
+        seen[i] = p
+    missing = sorted(set(range(num_shards)) - set(seen))
+    if missing:
+        raise EvaluatorError(f"--merge: shard(s) {missing} of {num_shards} missing, expected all shards of the run")
+    rows = []  # (episode index, buffer, row, per-episode stats)
+    keys = list(prov0["episodes"])
+    for _, buf, prov in loaded:
+        table = prov["episodes"]
+        for row, e in enumerate(table["index"]):
+            rows.append((int(e), buf, row, {k: table[k][row] for k in keys}))
+    rows.sort(key=lambda r: r[0])
+    if [r[0] for r in rows] != list(range(int(prov0["num_episodes"]))):
+        raise EvaluatorError(f"--merge: the shards hold {len(rows)} episodes, expected episodes "
+                             f"0..{prov0['num_episodes'] - 1} exactly once")
+    env_info = {k: b0.metadata[k] for k in ("env_id", "rom", "ale_py_version", "num_actions", "action_meanings",
+                                            "preprocessing")}
+    provenance = {k: v for k, v in prov0.items() if k not in ("wall_s", "agent_steps_per_s")}
+    provenance.update({
+        "num_shards": 1, "shard_index": 0, "source_num_shards": num_shards,
+        "created_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "merged_from": [{"path": str(Path(p).resolve()), "sha256": sha256_file(p),
+                         "shard_index": int(prov["shard_index"])} for p, _, prov in sorted(
+                             loaded, key=lambda x: int(x[2]["shard_index"]))],
+        "episodes": {k: [r[3][k] for r in rows] for k in keys},
+    })
+    merged = MementoBuffer.from_states([buf.state(row) for _, buf, row, _ in rows],
+                                       [buf.max_returns[row] for _, buf, row, _ in rows], env_info, provenance)
+    return out, write_outputs(merged, out)
+
+
+# ----- command line ----------------------------------------------------------------------------------------------
+def _on_signal(signum, frame):
+    # Ctrl-C and SIGTERM (a batch scheduler's time limit) both stop the evaluation the same way
+    _signals_received.append(signum)
+    raise KeyboardInterrupt()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
+    try:
+        if args.merge:
+            path, summary = merge_buffers(list(args.merge), args.output)
+            print(f"merged {len(args.merge)} shard(s) into {path}")
+            print(format_summary(summary))
+            return 0
+        setup = prepare(args)
+        on_main = threading.current_thread() is threading.main_thread()  # signal handlers: main thread only
+        previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if on_main else {}
+        try:
+            results, stats = evaluate(setup)
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        written = finish(setup, results, stats)
+    except KeyboardInterrupt:  # before the loop started or while writing: atomic writes leave nothing torn
+        print("interrupted: nothing written", file=sys.stderr)
+        return 130
+    except (ValueError, memento_env.WorkerError) as e:  # one-line errors of this file, pnn.py and memento_env.py
+        raise SystemExit(f"error: {' '.join(str(e).split())}") from None
+    if written is None:
+        print(f"interrupted before any episode finished: nothing written ({setup.output} untouched)", file=sys.stderr)
+        return 130
+    path, summary = written
+    print(format_summary(summary))
+    print(f"  {stats.agent_steps:,} agent steps in {stats.wall_s:.1f} s "
+          f"({stats.agent_steps / max(stats.wall_s, 1e-9):,.0f} agent steps/s)")
+    if stats.interrupted:
+        print(f"interrupted: wrote the {len(results)} finished episode(s) to {path} (partial=true); "
+              f"{setup.output} untouched", file=sys.stderr)
+        return 130
+    print(f"wrote {path} and {summary_path(path)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

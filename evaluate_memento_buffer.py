@@ -48,7 +48,6 @@ stops with a one-line `error: ...` before any work and leaves no output file.
 from __future__ import annotations
 
 import datetime
-import hashlib
 import json
 import math
 import os
@@ -67,7 +66,7 @@ import torch
 import tyro
 
 import memento_env
-from memento_env import MementoBuffer, check_restore_fidelity, check_same_game, make_vector_env
+from memento_env import MementoBuffer, check_restore_fidelity, check_same_game, make_vector_env, sha256_file
 from pnn import PNN, load_checkpoint
 
 TOOL = "evaluate_memento_buffer.py"
@@ -128,14 +127,6 @@ class Args:
 
 
 # ----- small helpers ------------------------------------------------------------------------------------------
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Temp file in the same folder, then os.replace: readers never see a torn file."""
     path = Path(path)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -138,6 +139,15 @@ def atari_env_info(spec: AtariSpec, frame_skip: int = 4, noop_max: int = 30) -> 
             "fire_reset": bool(spec.fire_reset),
         },
     }
+
+
+def sha256_file(path: str | Path) -> str:
+    """sha256 of a file that travels between stages (checkpoint, buffer): the provenance in every output."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def check_same_game(expected: dict, found: dict, where: str) -> None:

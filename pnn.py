@@ -76,7 +76,7 @@ class PNNBlock(nn.Module):
             return F.conv2d(x, weight, bias, self.W.stride, padding=left)
         return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)
 
-    def lateral(self, h_earlier: torch.Tensor) -> torch.Tensor:
+    def lateral(self, h_earlier: list[torch.Tensor]) -> torch.Tensor:
         """sum_t V_{t:c} alpha_{t:c} h_t, with alpha folded into V's weight: V(alpha h) = (alpha W_V) h + b_V."""
         out = 0
         for t, V in enumerate(self.V):
@@ -85,7 +85,7 @@ class PNNBlock(nn.Module):
             out = out + layer(h_earlier[t], weight, V.bias)
         return out
 
-    def forward(self, h_own: torch.Tensor, h_earlier: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, h_own: torch.Tensor, h_earlier: list[torch.Tensor] | None) -> torch.Tensor:
         if self.A is None:
             return self.phi(self.layer(self.W.weight, self.W.bias, h_own))
         # eq. 3.1: A_c Phi(sum_t V_{t:c} alpha_{t:c} h_t), A with the same padding, kernel and stride as W
@@ -131,7 +131,7 @@ class Column(nn.Module):
         self.policy_head = PNNBlock(head(num_actions), lateral_fc, num_earlier, False, alpha_init, 0.01)
         self.value_head = PNNBlock(head(1), lateral_fc, num_earlier, False, alpha_init, 1.0)
 
-    def features(self, x: torch.Tensor, laterals: list[torch.Tensor] | None) -> list[torch.Tensor]:
+    def features(self, x: torch.Tensor, laterals: list[list[torch.Tensor]] | None) -> list[torch.Tensor]:
         """The input of every layer after the first: [h^(1), ..., h^(L)], the last one flattened for the heads."""
         hiddens, h = [], x
         for layer, block in enumerate(self.blocks):
@@ -141,7 +141,7 @@ class Column(nn.Module):
             hiddens.append(h)
         return hiddens
 
-    def heads(self, h: torch.Tensor, lateral: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def heads(self, h: torch.Tensor, lateral: list[torch.Tensor] | None) -> tuple[torch.Tensor, torch.Tensor]:
         return self.policy_head(h, lateral), self.value_head(h, lateral).squeeze(-1)
 
 
@@ -219,26 +219,27 @@ class PNN(nn.Module):
             return obs.contiguous(memory_format=torch.channels_last).float().div_(255.0)
         return obs.float()
 
-    def _stacked_laterals(self, hiddens: list[list[torch.Tensor]]) -> list[torch.Tensor] | None:
-        # hiddens[t][l] -> laterals[l] of shape (num_earlier, batch, ...)
+    def _laterals(self, hiddens: list[list[torch.Tensor]]) -> list[list[torch.Tensor]] | None:
+        # hiddens[t][l] (column t, layer l) -> laterals[l][t]: per layer, the earlier columns' activations
         if not hiddens:
             return None
-        return [torch.stack([h[layer] for h in hiddens]) for layer in range(len(hiddens[0]))]
+        return [[h[layer] for h in hiddens] for layer in range(len(hiddens[0]))]
 
-    def _lateral_inputs(self, x: torch.Tensor, c: int) -> list[torch.Tensor] | None:
+    def _lateral_inputs(self, x: torch.Tensor, c: int) -> list[list[torch.Tensor]] | None:
         hiddens: list[list[torch.Tensor]] = []
         with torch.no_grad():  # frozen columns: no graph
             for t in range(c):
-                hiddens.append(self.columns[t].features(x, self._stacked_laterals(hiddens)))
-        return self._stacked_laterals(hiddens)
+                hiddens.append(self.columns[t].features(x, self._laterals(hiddens)))
+        return self._laterals(hiddens)
 
-    def lateral_inputs(self, obs: torch.Tensor, column: int = -1) -> list[torch.Tensor] | None:
-        """Activations of the frozen columns < `column` that its adapters read; None for column 1."""
+    def lateral_inputs(self, obs: torch.Tensor, column: int = -1) -> list[list[torch.Tensor]] | None:
+        """Activations of the frozen columns < `column` that its adapters read, laterals[layer][earlier column]
+        (each (batch, ...), layers after the first); None for column 1."""
         c = self._column_index(column)
         return self._lateral_inputs(self._preprocess(obs), c) if c > 0 else None
 
     def forward(self, obs: torch.Tensor, column: int = -1,
-                laterals: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                laterals: list[list[torch.Tensor]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         c = self._column_index(column)
         x = self._preprocess(obs)
         if laterals is None and c > 0:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import collections
 import ctypes
-import hashlib
 import json
 import math
 import os
@@ -31,7 +30,7 @@ import torch
 import torch.nn.functional as F
 import tyro
 
-from memento_env import MementoBuffer, check_same_game, make_vector_env
+from memento_env import MementoBuffer, check_same_game, make_vector_env, sha256_file
 from pnn import PNN, load_checkpoint, save_checkpoint
 
 
@@ -169,14 +168,6 @@ def plateau_reached(history: list[tuple[int, float]], window_steps: int, min_imp
     return recent <= before + min_improvement * abs(before)
 
 
-def sha256_of(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 # ----- run bookkeeping ----------------------------------------------------------------------------------------------
 class StopFlag:
     """First Ctrl-C (or SIGTERM, e.g. SLURM preemption) stops after the current update and writes latest.pt;
@@ -264,7 +255,7 @@ def train(args: Args) -> dict:
         if source_env is None:
             raise SystemExit("error: --memento-buffer needs --init-checkpoint (the column whose buffer it is)")
         MementoBuffer.load(args.memento_buffer, expect_env_info=source_env)  # one-line BufferError if not
-        buffer_sha256 = sha256_of(args.memento_buffer)
+        buffer_sha256 = sha256_file(args.memento_buffer)
     elif not args.add_column and args.init_checkpoint is None:
         raise SystemExit("error: --no-add-column needs --init-checkpoint")
     mode = ("base" if not args.init_checkpoint else "continued_base" if not args.memento_buffer
@@ -303,7 +294,7 @@ def train(args: Args) -> dict:
         column = model.num_columns  # 1-based number of the trained column
 
         lineage = {"mode": mode, "parent_checkpoint": args.init_checkpoint,
-                   "parent_checkpoint_sha256": sha256_of(args.init_checkpoint) if parent else None,
+                   "parent_checkpoint_sha256": sha256_file(args.init_checkpoint) if parent else None,
                    "memento_buffer": args.memento_buffer, "memento_buffer_sha256": buffer_sha256,
                    "parent_lineage": parent.get("lineage") if parent else None}
 
@@ -425,13 +416,14 @@ def train(args: Args) -> dict:
                 if model.num_columns > 1:
                     chunks = [model.lateral_inputs(b_obs[i:i + args.minibatch_size])
                               for i in range(0, args.batch_size, args.minibatch_size)]
-                    b_laterals = [torch.cat([c[layer] for c in chunks], dim=1) for layer in range(len(chunks[0]))]
+                    b_laterals = [[torch.cat([c[layer][t] for c in chunks]) for t in range(len(chunks[0][layer]))]
+                                  for layer in range(len(chunks[0]))]
 
                 model.train()
                 for epoch in range(args.update_epochs):
                     epoch_kls, epoch_stats = [], collections.defaultdict(list)
                     for mb in torch.randperm(args.batch_size, device=device).split(args.minibatch_size):
-                        laterals = [h[:, mb] for h in b_laterals] if b_laterals is not None else None
+                        laterals = [[h[mb] for h in layer] for layer in b_laterals] if b_laterals is not None else None
                         logits, new_value = model(b_obs[mb], laterals=laterals)
                         new_logp_all = torch.log_softmax(logits, -1)
                         new_logprob = new_logp_all.gather(1, b_actions[mb, None]).squeeze(1)

@@ -13,9 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from memento_env import MementoBuffer
+from memento_env import MementoBuffer, sha256_file
 from pnn import PNN, load_checkpoint
-from ppo_pnn_memento import sha256_of
 
 ROOT = Path(__file__).resolve().parents[1]
 GAME = "BreakoutNoFrameskip-v4"
@@ -103,4 +102,4 @@ def test_baselines_from_the_same_base_checkpoint(pipeline):
     for run_dir, mode in ((memento, "memento"), (continued, "continued_base")):
         ckpt = load_checkpoint(run_dir / "latest.pt")
         assert ckpt["mode"] == mode and ckpt["model"]["architecture"]["num_columns"] == 1
-        assert ckpt["lineage"]["parent_checkpoint_sha256"] == sha256_of(base / "latest.pt")
+        assert ckpt["lineage"]["parent_checkpoint_sha256"] == sha256_file(base / "latest.pt")

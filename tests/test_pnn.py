@@ -112,7 +112,7 @@ def test_cached_laterals_give_the_same_outputs_and_gradients():
     model = PNN(ATARI, 6, 3)
     obs = atari_batch()
     laterals = model.lateral_inputs(obs)
-    assert [tuple(h.shape[:2]) for h in laterals] == [(2, 6)] * 3
+    assert [[tuple(h.shape[:1]) for h in layer] for layer in laterals] == [[(6,), (6,)]] * 3
     direct = model(obs)
     cached = model(obs, laterals=laterals)
     assert torch.equal(direct[0], cached[0]) and torch.equal(direct[1], cached[1])

@@ -16,7 +16,6 @@ import collections
 import ctypes
 import json
 import math
-import os
 import random
 import signal
 import sys
@@ -27,7 +26,6 @@ from typing import Literal
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 import tyro
 
 from memento_env import MementoBuffer, check_same_game, make_vector_env, sha256_file
@@ -342,7 +340,7 @@ def train(args: Args) -> dict:
         else:
             next_obs_np, _ = envs.reset(seed=args.seed)
         next_obs = torch.as_tensor(next_obs_np, device=device).clone()
-        next_done = torch.zeros(args.num_envs, device=device)
+        lateral_store = None  # per layer, per frozen column: activations of the whole rollout batch
         recent_scores = collections.deque(state["recent_scores"], maxlen=args.score_window_episodes)
         num_updates = args.total_timesteps // args.batch_size
 
@@ -376,8 +374,19 @@ def train(args: Args) -> dict:
                 for step in range(args.num_steps):
                     obs[step] = next_obs
                     with torch.no_grad():
-                        logits, value = model(next_obs)
+                        # the frozen columns' activations: for this step's action, and kept for every epoch
+                        laterals = model.lateral_inputs(next_obs)
+                        logits, value = model(next_obs, laterals=laterals)
                         action = torch.distributions.Categorical(logits=logits).sample()
+                        if laterals is not None:
+                            if lateral_store is None:
+                                lateral_store = [[torch.empty((args.batch_size, *h.shape[1:]), device=device).to(
+                                    memory_format=torch.channels_last if h.dim() == 4 else torch.contiguous_format)
+                                    for h in layer] for layer in laterals]
+                            rows = slice(step * args.num_envs, (step + 1) * args.num_envs)  # = rows of b_obs
+                            for layer, stored in zip(laterals, lateral_store):
+                                for h, store in zip(layer, stored):
+                                    store[rows] = h
                     actions[step], values[step], old_logits[step] = action, value, logits
                     logprobs[step] = torch.log_softmax(logits, -1).gather(1, action[:, None]).squeeze(1)
                     next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
@@ -411,13 +420,8 @@ def train(args: Args) -> dict:
                 b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
                 if args.norm_adv:  # RLlib standardises over the whole train batch
                     b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + 1e-8)
-                # frozen columns are fixed: compute their activations once per batch, reuse them in every epoch
-                b_laterals = None
-                if model.num_columns > 1:
-                    chunks = [model.lateral_inputs(b_obs[i:i + args.minibatch_size])
-                              for i in range(0, args.batch_size, args.minibatch_size)]
-                    b_laterals = [[torch.cat([c[layer][t] for c in chunks]) for t in range(len(chunks[0][layer]))]
-                                  for layer in range(len(chunks[0]))]
+                # frozen columns are fixed: their activations from the rollout serve every epoch (no recomputation)
+                b_laterals = lateral_store
 
                 model.train()
                 for epoch in range(args.update_epochs):

@@ -66,7 +66,7 @@ import torch
 import tyro
 
 import memento_env
-from memento_env import MementoBuffer, check_restore_fidelity, check_same_game, make_vector_env, sha256_file
+from memento_env import MementoBuffer, check_restore_fidelity, check_same_game, make_vector_env, sha256_file, atomic_write
 from pnn import PNN, load_checkpoint
 
 TOOL = "evaluate_memento_buffer.py"
@@ -127,24 +127,6 @@ class Args:
 
 
 # ----- small helpers ------------------------------------------------------------------------------------------
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Temp file in the same folder, then os.replace: readers never see a torn file."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the permissions open() would
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def summary_path(output: str | Path) -> Path:
     return Path(output).with_suffix(".summary.json")
 
@@ -512,7 +494,8 @@ def write_outputs(buffer: MementoBuffer, path: Path) -> dict:
     """Buffer first (atomic, memento_env format), then the JSON summary beside it (atomic)."""
     buffer.save(path)
     summary = make_summary(buffer.metadata["provenance"], path)
-    atomic_write_text(summary_path(path), json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    text = json.dumps(summary, indent=2, sort_keys=True) + "\n"
+    atomic_write(summary_path(path), lambda f: f.write(text.encode()))
     return summary
 
 

@@ -141,6 +141,25 @@ def atari_env_info(spec: AtariSpec, frame_skip: int = 4, noop_max: int = 30) -> 
     }
 
 
+def atomic_write(path: str | Path, write) -> None:
+    """Write `path` through `write(binary file)` atomically (temp file in the same folder, then os.replace): the
+    next stage or job never reads a torn file. The file gets the permissions open() would give, not mkstemp's 0600."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def sha256_file(path: str | Path) -> str:
     """sha256 of a file that travels between stages (checkpoint, buffer): the provenance in every output."""
     digest = hashlib.sha256()
@@ -896,17 +915,8 @@ class MementoBuffer:
             raise BufferError(f"{path}: field 'metadata' is not JSON-serialisable ({_one_line(e)})") from None
         _check_arrays(arrays, str(path))
         _parse_metadata(arrays["metadata"], str(path))
-        fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:  # a file object: np.savez would append ".npz" to a bare name
-                np.savez_compressed(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
+        # through a file object: np.savez would append ".npz" to a bare name
+        atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
     @classmethod
     def load(cls, path: str | Path, expect_env_info: dict | None = None) -> MementoBuffer:

@@ -60,18 +60,14 @@ class PNNBlock(nn.Module):
         # Phi = ReLU in hidden layers; identity in the heads (Appendix A.2: Identity-54/57 around the head adapter)
         return torch.relu(x) if self.relu else x
 
-    def covers_input(self, weight: torch.Tensor, x: torch.Tensor) -> bool:
-        left, right, top, bottom = self.pad
-        return weight.dim() == 2 or (x.shape[-2] + top + bottom, x.shape[-1] + left + right) == tuple(weight.shape[-2:])
-
     def layer(self, weight: torch.Tensor, bias: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """W's geometry applied with `weight`: Linear, or ZeroPad2d + Conv2d computed the cheapest exact way."""
         if weight.dim() == 2:
             return F.linear(x, weight, bias)
-        if self.covers_input(weight, x):
+        left, right, top, bottom = self.pad
+        if (x.shape[-2] + top + bottom, x.shape[-1] + left + right) == tuple(weight.shape[-2:]):
             # the kernel covers the whole input (conv3: 11x11 on 11x11): a matrix product, faster than a conv
             return F.linear(F.pad(x, self.pad).flatten(1), weight.flatten(1), bias)[:, :, None, None]
-        left, right, top, bottom = self.pad
         if left == right == top == bottom:  # symmetric: the conv pads itself (no padded copy of the input)
             return F.conv2d(x, weight, bias, self.W.stride, padding=left)
         return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)

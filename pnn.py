@@ -39,6 +39,8 @@ def _init_layer(layer: nn.Module, std: float) -> nn.Module:
     # CleanRL initialisation: orthogonal weights with gain `std`, zero bias.
     nn.init.orthogonal_(layer.weight, std)
     nn.init.constant_(layer.bias, 0.0)
+    if layer.weight.dim() == 4:  # channels-last conv weights, like the activations (see PNNBlock.layer)
+        layer.weight.data = layer.weight.data.contiguous(memory_format=torch.channels_last)
     return layer
 
 
@@ -57,8 +59,9 @@ class PNNBlock(nn.Module):
         self.A = _init_layer(make_layer(), std) if num_earlier else None
 
     def phi(self, x: torch.Tensor) -> torch.Tensor:
-        # Phi = ReLU in hidden layers; identity in the heads (Appendix A.2: Identity-54/57 around the head adapter)
-        return torch.relu(x) if self.relu else x
+        # Phi = ReLU in hidden layers; identity in the heads (Appendix A.2: Identity-54/57 around the head adapter);
+        # in place: x is always a fresh sum or layer output that no backward needs
+        return torch.relu_(x) if self.relu else x
 
     def layer(self, weight: torch.Tensor, bias: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """W's geometry applied with `weight`: Linear, or ZeroPad2d + Conv2d computed the cheapest exact way."""
@@ -66,24 +69,31 @@ class PNNBlock(nn.Module):
             return F.linear(x, weight, bias)
         left, right, top, bottom = self.pad
         if (x.shape[-2] + top + bottom, x.shape[-1] + left + right) == tuple(weight.shape[-2:]):
-            # the kernel covers the whole input (conv3: 11x11 on 11x11): a matrix product, faster than a conv
-            return F.linear(F.pad(x, self.pad).flatten(1), weight.flatten(1), bias)[:, :, None, None]
+            # the kernel covers the whole input (conv3: 11x11 on 11x11): a matrix product, faster than a conv,
+            # contracted in (H, W, C) order so that channels-last input and weight flatten as views, not copies
+            x = F.pad(x, self.pad) if any(self.pad) else x
+            return F.linear(x.permute(0, 2, 3, 1).flatten(1), weight.permute(0, 2, 3, 1).flatten(1),
+                            bias)[:, :, None, None]
         if left == right == top == bottom:  # symmetric: the conv pads itself (no padded copy of the input)
             return F.conv2d(x, weight, bias, self.W.stride, padding=left)
         return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)
 
     def lateral(self, h_earlier: list[torch.Tensor]) -> torch.Tensor:
         """sum_t V_{t:c} alpha_{t:c} h_t, with alpha folded into V's weight: V(alpha h) = (alpha W_V) h + b_V."""
-        out = 0
+        out = None
         for t, V in enumerate(self.V):
             weight = self.alpha[t] * V.weight
             layer = F.conv2d if weight.dim() == 4 else F.linear  # 1x1 conv (conv layers) or Linear (heads)
-            out = out + layer(h_earlier[t], weight, V.bias)
+            term = layer(h_earlier[t], weight, V.bias)
+            out = term if out is None else out + term
         return out
 
-    def forward(self, h_own: torch.Tensor, h_earlier: list[torch.Tensor] | None) -> torch.Tensor:
+    def forward(self, h_own: torch.Tensor, h_earlier: list[torch.Tensor] | None,
+                input_scale: float = 1.0) -> torch.Tensor:
         if self.A is None:
-            return self.phi(self.layer(self.W.weight, self.W.bias, h_own))
+            # W (s x) = (s W) x: the first layer takes the frames' 1/255 scaling into its weight (no pass over x)
+            weight = self.W.weight * input_scale if input_scale != 1.0 else self.W.weight
+            return self.phi(self.layer(weight, self.W.bias, h_own))
         # eq. 3.1: A_c Phi(sum_t V_{t:c} alpha_{t:c} h_t), A with the same padding, kernel and stride as W
         lateral = self.phi(self.lateral(h_earlier))
         return self.phi(self.layer(self.W.weight, self.W.bias, h_own) + self.layer(self.A.weight, self.A.bias, lateral))
@@ -127,11 +137,16 @@ class Column(nn.Module):
         self.policy_head = PNNBlock(head(num_actions), lateral_fc, num_earlier, False, alpha_init, 0.01)
         self.value_head = PNNBlock(head(1), lateral_fc, num_earlier, False, alpha_init, 1.0)
 
-    def features(self, x: torch.Tensor, laterals: list[list[torch.Tensor]] | None) -> list[torch.Tensor]:
-        """The input of every layer after the first: [h^(1), ..., h^(L)], the last one flattened for the heads."""
+    def features(self, x: torch.Tensor, laterals: list[list[torch.Tensor]] | None,
+                 input_scale: float = 1.0) -> list[torch.Tensor]:
+        """The input of every layer after the first: [h^(1), ..., h^(L)], the last one flattened for the heads;
+        the network's input is `input_scale * x`."""
         hiddens, h = [], x
         for layer, block in enumerate(self.blocks):
-            h = block(h, laterals[layer - 1] if layer > 0 and laterals else None)
+            if layer == 0:
+                h = block(h, None, input_scale)
+            else:
+                h = block(h, laterals[layer - 1] if laterals else None)
             if layer == len(self.blocks) - 1:
                 h = h.flatten(1)
             hiddens.append(h)
@@ -209,11 +224,13 @@ class PNN(nn.Module):
         return column % self.num_columns
 
     # ----- forward ---------------------------------------------------------------------------------------------
-    def _preprocess(self, obs: torch.Tensor) -> torch.Tensor:
+    def _preprocess(self, obs: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """The input as float, and the scale the first layer applies to it."""
         if obs.dtype == torch.uint8:
-            # Table 4.2 input: frames scaled to [0, 1]; channels-last, in which oneDNN's CPU convs run ~2x faster
-            return obs.contiguous(memory_format=torch.channels_last).float().div_(255.0)
-        return obs.float()
+            # Table 4.2 input: frames scaled to [0, 1] (by the first layer); channels-last, in which oneDNN's CPU
+            # convs run ~2x faster
+            return obs.contiguous(memory_format=torch.channels_last).float(), 1.0 / 255.0
+        return obs.float(), 1.0
 
     def _laterals(self, hiddens: list[list[torch.Tensor]]) -> list[list[torch.Tensor]] | None:
         # hiddens[t][l] (column t, layer l) -> laterals[l][t]: per layer, the earlier columns' activations
@@ -221,26 +238,26 @@ class PNN(nn.Module):
             return None
         return [[h[layer] for h in hiddens] for layer in range(len(hiddens[0]))]
 
-    def _lateral_inputs(self, x: torch.Tensor, c: int) -> list[list[torch.Tensor]] | None:
+    def _lateral_inputs(self, x: torch.Tensor, input_scale: float, c: int) -> list[list[torch.Tensor]] | None:
         hiddens: list[list[torch.Tensor]] = []
         with torch.no_grad():  # frozen columns: no graph
             for t in range(c):
-                hiddens.append(self.columns[t].features(x, self._laterals(hiddens)))
+                hiddens.append(self.columns[t].features(x, self._laterals(hiddens), input_scale))
         return self._laterals(hiddens)
 
     def lateral_inputs(self, obs: torch.Tensor, column: int = -1) -> list[list[torch.Tensor]] | None:
         """Activations of the frozen columns < `column` that its adapters read, laterals[layer][earlier column]
         (each (batch, ...), layers after the first); None for column 1."""
         c = self._column_index(column)
-        return self._lateral_inputs(self._preprocess(obs), c) if c > 0 else None
+        return self._lateral_inputs(*self._preprocess(obs), c) if c > 0 else None
 
     def forward(self, obs: torch.Tensor, column: int = -1,
                 laterals: list[list[torch.Tensor]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         c = self._column_index(column)
-        x = self._preprocess(obs)
+        x, input_scale = self._preprocess(obs)
         if laterals is None and c > 0:
-            laterals = self._lateral_inputs(x, c)
-        hiddens = self.columns[c].features(x, laterals)
+            laterals = self._lateral_inputs(x, input_scale, c)
+        hiddens = self.columns[c].features(x, laterals, input_scale)
         return self.columns[c].heads(hiddens[-1], laterals[-1] if laterals else None)
 
     # ----- checkpoints -----------------------------------------------------------------------------------------

@@ -214,6 +214,16 @@ def keep_freed_memory() -> None:
         pass
 
 
+def take_rows(batch: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """batch[rows] (same layout) as one index_select over a 2-D view of the rows: for channels-last frames and
+    activations ~10x faster than advanced indexing, which gathers element by element."""
+    if batch.dim() == 4 and batch.is_contiguous(memory_format=torch.channels_last):
+        n, c, h, w = batch.shape
+        flat = batch.permute(0, 2, 3, 1).reshape(n, h * w * c)  # a view: the rows are contiguous (h, w, c)
+        return torch.index_select(flat, 0, rows).view(-1, h, w, c).permute(0, 3, 1, 2)
+    return torch.index_select(batch.reshape(batch.shape[0], -1), 0, rows).view(-1, *batch.shape[1:])
+
+
 def format_duration(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
@@ -288,7 +298,8 @@ def train(args: Args) -> dict:
         model = model.to(device)
         parent_columns = [{k: v.clone() for k, v in c.state_dict().items()} for c in model.columns[:-1]]
         # only the trainable (last) column is optimised; built after add_column so it holds the new column
-        optimizer = torch.optim.Adam(model.trainable_parameters(), lr=args.learning_rate, eps=1e-5)
+        # fused: one kernel per step for all parameters (half the optimizer time of the per-tensor loop on CPU)
+        optimizer = torch.optim.Adam(model.trainable_parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
         column = model.num_columns  # 1-based number of the trained column
 
         lineage = {"mode": mode, "parent_checkpoint": args.init_checkpoint,
@@ -427,8 +438,9 @@ def train(args: Args) -> dict:
                 for epoch in range(args.update_epochs):
                     epoch_kls, epoch_stats = [], collections.defaultdict(list)
                     for mb in torch.randperm(args.batch_size, device=device).split(args.minibatch_size):
-                        laterals = [[h[mb] for h in layer] for layer in b_laterals] if b_laterals is not None else None
-                        logits, new_value = model(b_obs[mb], laterals=laterals)
+                        laterals = ([[take_rows(h, mb) for h in layer] for layer in b_laterals]
+                                    if b_laterals is not None else None)
+                        logits, new_value = model(take_rows(b_obs, mb), laterals=laterals)
                         new_logp_all = torch.log_softmax(logits, -1)
                         new_logprob = new_logp_all.gather(1, b_actions[mb, None]).squeeze(1)
                         entropy = -(new_logp_all.exp() * new_logp_all).sum(-1)

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from ppo_pnn_memento import adapt_kl_coeff, compute_gae, plateau_reached
+from ppo_pnn_memento import adapt_kl_coeff, compute_gae, plateau_reached, take_rows
 
 
 def test_gae_matches_a_hand_computed_fragment():
@@ -35,3 +35,16 @@ def test_plateau_needs_a_full_window_without_relative_improvement():
     assert not plateau_reached(flat[:5], window_steps=1000, min_improvement=0.01)  # history shorter than window
     improving = [(step, 100.0 + (2.0 if step > 1500 else 0.0)) for step in range(0, 2001, 100)]
     assert not plateau_reached(improving, window_steps=1000, min_improvement=0.01)  # +2% > 1%
+
+
+@pytest.mark.parametrize("shape,channels_last", [((40, 4, 84, 84), True), ((40, 16, 21, 21), True),
+                                                  ((40, 4, 84, 84), False), ((40, 256), False), ((40,), False)])
+def test_take_rows_is_indexing_and_keeps_the_layout(shape, channels_last):
+    batch = torch.randn(shape)
+    if channels_last:
+        batch = batch.contiguous(memory_format=torch.channels_last)
+    rows = torch.randperm(40)[:13]
+    taken = take_rows(batch, rows)
+    assert torch.equal(taken, batch[rows])
+    if channels_last:  # the minibatch stays in the layout the convs are fast in
+        assert taken.is_contiguous(memory_format=torch.channels_last)

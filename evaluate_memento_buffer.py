@@ -96,8 +96,9 @@ class Args:
     """allow --epsilon >= 0.002 (not the thesis's evaluation; for tests and experiments)"""
     sample: bool = False
     """sample actions from the policy's Categorical instead of epsilon-greedy (--epsilon is then not used)"""
-    num_envs: int = 16
-    """games played in parallel; keep it (and --env-groups) fixed across shards for bit-identical logits"""
+    num_envs: int = 64
+    """games played in parallel (64 = 2 inference batches of 32: ~1.3x the agent steps/s of 16 on 2 CPU cores);
+    keep it (and --env-groups) fixed across shards for bit-identical logits"""
     env_groups: int = 2
     """split the games into this many vector envs that step concurrently, so the forward pass of one group
     overlaps the emulation of the others (1: step and infer in turn)"""

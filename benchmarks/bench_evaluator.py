@@ -1,12 +1,14 @@
 """Evaluator throughput beside the raw vector-env stepping rate, in one run on the same envs (issue 4).
 
-    python benchmarks/bench_evaluator.py                       # Breakout, 16 envs, a random column-1 PNN
+    python benchmarks/bench_evaluator.py                       # Breakout, 64 envs, a random column-1 PNN
     python benchmarks/bench_evaluator.py --num-envs 32 --seconds 30 --checkpoint runs/base/checkpoint.pt
 
 Prints agent steps/s of (a) the raw vector env with uniform random actions, (b) the evaluator's loop
 (`run_episodes`: batched inference, epsilon-greedy, clone on rising return, restores at episode starts) on the
 same vector env, and (c) batched inference alone, then the ratio (b)/(a) (target >= 0.8). The raw rate is
-measured before and after the evaluator and averaged, since other jobs on a shared machine move it.
+measured before and after the evaluator and averaged, since other jobs on a shared machine move it. Last, the
+ceiling: the rate of a loop that spends only the raw emulation's CPU and the forward pass's CPU on each agent step
+with every core busy, which no evaluator running its network on these cores can exceed.
 """
 
 from __future__ import annotations
@@ -35,8 +37,8 @@ class Args:
     """Atari game (ignored with --checkpoint, which names its own)"""
     checkpoint: str | None = None
     """checkpoint to evaluate (default: a freshly initialised 1-column PNN)"""
-    num_envs: int = 16
-    """parallel games"""
+    num_envs: int = 64
+    """parallel games (the evaluator's default)"""
     seconds: float = 15.0
     """measuring time per phase"""
     device: str = "auto"
@@ -125,11 +127,12 @@ def main() -> None:
             single.close()
         with torch.inference_mode():
             model(obs, setup.column - 1)
-            calls, t0 = 0, time.perf_counter()
+            calls, t0, cpu0 = 0, time.perf_counter(), time.process_time()
             while time.perf_counter() - t0 < min(args.seconds, 5.0):
                 model(obs, setup.column - 1)[0].argmax(1).cpu()
                 calls += 1
-            inference = calls * args.num_envs / (time.perf_counter() - t0)
+            inference = calls * obs.shape[0] / (time.perf_counter() - t0)
+            inference_cpu = 1000 * (time.process_time() - cpu0) / (calls * obs.shape[0])  # envs closed: all inference
     raw, raw_cpu = (raw_before + raw_after) / 2, (raw_cpu_before + raw_cpu_after) / 2
     print(f"{setup.env_id}, {args.num_envs} envs in {len(ev.group_sizes(args.num_envs, args.env_groups))} group(s), "
           f"column {setup.column}, device {setup.device}, torch threads {torch.get_num_threads()}, "
@@ -140,7 +143,13 @@ def main() -> None:
           f"({len(results)} episodes finished)")
     print(f"  raw, one {args.num_envs}-env vector env:       {raw_single:8,.0f} agent steps/s  {raw_single_cpu:6.3f} "
           f"CPU-s/1000 steps  (reference)")
-    print(f"  inference alone (batch {obs.shape[0]}):       {inference:8,.0f} samples/s")
+    print(f"  inference alone (batch {obs.shape[0]}):       {inference:8,.0f} samples/s     {inference_cpu:6.3f} "
+          f"CPU-s/1000 samples")
+    # any evaluator must spend at least the raw emulation's CPU plus the forward pass's CPU on every agent step
+    cores = os.cpu_count() or 1
+    ceiling = min(raw, cores / (raw_cpu + inference_cpu) * 1000)
+    print(f"  ceiling on {cores} cores:                {ceiling:8,.0f} agent steps/s = {ceiling / raw:.2f}x raw "
+          f"(emulation + inference CPU per step, every core busy, zero other cost)")
     print(f"  ratio evaluator / raw env: {evaluator / raw:.2f}x wall-clock, {raw_cpu / eval_cpu:.2f}x in CPU time per "
           f"agent step (target >= 0.8x; CPU time is what a dedicated machine of this size turns into speed)")
 

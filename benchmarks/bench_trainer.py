@@ -1,11 +1,18 @@
 """Trainer speed with the thesis config: SPS of columns 1, 2, 3 beside the bound made of rates measured here.
 
     python benchmarks/bench_trainer.py                      # thesis config: 50 envs x 100 steps, 10 x 500, 10 epochs
+    python benchmarks/bench_trainer.py --rounds 5           # more rounds, tighter medians
 
 bound = 1 / (1/env_steps_per_s + update_epochs/fwd_bwd_samples_per_s + 1/inference_samples_per_s), where
 env_steps_per_s is the vector env with random actions, fwd_bwd_samples_per_s one column-1 PPO minibatch step
 (forward, backward, Adam) and inference_samples_per_s a column-1 rollout forward over all envs. Targets:
 SPS(column 1) >= 0.95 x bound, SPS(column 2) >= 0.6 x SPS(column 1), SPS(column 3) >= 0.55 x SPS(column 1).
+
+A shared machine's speed drifts by tens of percent over minutes, so the figures are taken in rounds: each round
+measures the three rates and then one training update of each column (a fresh one-update run: column 1 from
+scratch, columns 2 and 3 from the warm-up runs' checkpoints), and every ratio is taken within a round. The table
+shows each round; the verdict uses the medians over rounds. A warm-up round (not counted) comes first: in a warm
+process a run's first update is as fast as its later ones, which it is not in a cold one.
 """
 
 from __future__ import annotations
@@ -41,10 +48,10 @@ class Args:
     """minibatches per epoch (thesis: 10 of 500)"""
     update_epochs: int = 10
     """SGD epochs (thesis: 10)"""
-    updates: int = 3
-    """training updates per column; SPS is taken over updates 2.. (the first warms up)"""
-    env_steps: int = 20_000
-    """agent steps for the raw env rate"""
+    rounds: int = 3
+    """measured rounds, each: the three rates, then one update of each column"""
+    env_steps: int = 10_000
+    """agent steps for the raw env rate, per round"""
 
 
 def measure_env_rate(args: Args) -> float:
@@ -66,7 +73,7 @@ def measure_env_rate(args: Args) -> float:
 
 def measure_model_rates(args: Args, num_actions: int) -> tuple[float, float]:
     model = PNN((4, 84, 84), num_actions, 1)
-    optimizer = torch.optim.Adam(model.trainable_parameters(), lr=5e-5)
+    optimizer = torch.optim.Adam(model.trainable_parameters(), lr=5e-5, eps=1e-5, fused=True)  # as the trainer's
     minibatch = args.num_envs * args.num_steps // args.num_minibatches
     # frames stored channels-last, as the trainer keeps its batch
     obs = torch.randint(0, 256, (minibatch, 4, 84, 84), dtype=torch.uint8).contiguous(memory_format=torch.channels_last)
@@ -80,7 +87,7 @@ def measure_model_rates(args: Args, num_actions: int) -> tuple[float, float]:
         optimizer.step()
 
     fwd_bwd()
-    start, reps = time.perf_counter(), 8
+    start, reps = time.perf_counter(), 20  # ~2 s: long enough to average over the machine's short-term swings
     for _ in range(reps):
         fwd_bwd()
     fwd_bwd_rate = reps * minibatch / (time.perf_counter() - start)
@@ -88,7 +95,7 @@ def measure_model_rates(args: Args, num_actions: int) -> tuple[float, float]:
     rollout_obs = obs[: args.num_envs]
     with torch.no_grad():
         model(rollout_obs)
-        start, reps = time.perf_counter(), 40
+        start, reps = time.perf_counter(), 100
         for _ in range(reps):
             logits, _ = model(rollout_obs)
             torch.distributions.Categorical(logits=logits).sample()
@@ -111,52 +118,80 @@ def make_buffer(args: Args, path: Path) -> None:
         envs.close()
 
 
-def steady_sps(run_dir: Path, batch_size: int) -> float:
-    """Agent steps per second over updates 2.. (update 1 includes warm-up), from metrics.jsonl."""
+def update_seconds(run_dir: Path) -> dict:
+    """Seconds of the run's last update: whole, rollout and SGD (from metrics.jsonl)."""
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    durations = [r["perf/update_seconds"] for r in records if "perf/update_seconds" in r]
-    return batch_size / float(np.mean(durations[1:] or durations))
+    last = [r for r in records if "perf/update_seconds" in r][-1]
+    return {part: float(last[f"perf/{part}_seconds"]) for part in ("update", "rollout", "sgd")}
+
+
+def run_columns(args: Args, common: dict, parents: dict, tag: str) -> tuple[dict, dict]:
+    """One one-update run per column, column c > 1 from column c-1's checkpoint in `parents` (empty: the run just
+    made); returns ({column: seconds}, {column: run dir})."""
+    seconds, dirs = {}, {}
+    for column in (1, 2, 3):
+        extra = {} if column == 1 else {"init_checkpoint": f"{(parents or dirs)[column - 1]}/latest.pt",
+                                        "memento_buffer": "buffer.npz"}
+        summary = train(TrainArgs(**common, exp_name=f"bench_{tag}_c{column}", **extra))
+        dirs[column] = Path(summary["run_dir"])
+        seconds[column] = update_seconds(dirs[column])
+    return seconds, dirs
 
 
 def main(args: Args) -> None:
     keep_freed_memory()  # the trainer's allocator setting, so that the bound's rates are measured like it runs
     print(f"machine: {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads")
-    env_rate = measure_env_rate(args)
     envs = make_vector_env(args.env_id, 1, seed=0)
     num_actions = envs.single_action_space.n
     envs.close()
-    fwd_bwd_rate, inference_rate = measure_model_rates(args, num_actions)
-    bound = 1 / (1 / env_rate + args.update_epochs / fwd_bwd_rate + 1 / inference_rate)
-    print(f"env_steps_per_s        {env_rate:9.0f}   ({args.num_envs} envs, random actions)")
-    print(f"fwd_bwd_samples_per_s  {fwd_bwd_rate:9.0f}   (column 1, minibatch "
-          f"{args.num_envs * args.num_steps // args.num_minibatches})")
-    print(f"inference_samples_per_s{inference_rate:9.0f}   (column 1, batch {args.num_envs})")
-    print(f"bound                  {bound:9.1f}   agent steps/s for column 1")
-
     batch = args.num_envs * args.num_steps
     common = dict(env_id=args.env_id, num_envs=args.num_envs, num_steps=args.num_steps,
-                  num_minibatches=args.num_minibatches, update_epochs=args.update_epochs,
-                  total_timesteps=args.updates * batch, wandb_mode="disabled", save_every_updates=10**9)
-    sps = {}
+                  num_minibatches=args.num_minibatches, update_epochs=args.update_epochs, total_timesteps=batch,
+                  wandb_mode="disabled", save_every_updates=10**9)
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         cwd = os.getcwd()
         os.chdir(tmp)
         try:
             make_buffer(args, Path(tmp) / "buffer.npz")
-            s1 = train(TrainArgs(**common, exp_name="bench_c1"))
-            sps[1] = steady_sps(Path(s1["run_dir"]), batch)
-            s2 = train(TrainArgs(**common, exp_name="bench_c2", init_checkpoint=f"{s1['run_dir']}/latest.pt",
-                                 memento_buffer="buffer.npz"))
-            sps[2] = steady_sps(Path(s2["run_dir"]), batch)
-            s3 = train(TrainArgs(**common, exp_name="bench_c3", init_checkpoint=f"{s2['run_dir']}/latest.pt",
-                                 memento_buffer="buffer.npz"))
-            sps[3] = steady_sps(Path(s3["run_dir"]), batch)
+            _, parents = run_columns(args, common, {}, "warmup")  # warm process; checkpoints for columns 2, 3
+            for r in range(1, args.rounds + 1):
+                env_rate = measure_env_rate(args)
+                fwd_bwd_rate, inference_rate = measure_model_rates(args, num_actions)
+                bound = 1 / (1 / env_rate + args.update_epochs / fwd_bwd_rate + 1 / inference_rate)
+                seconds, _ = run_columns(args, common, parents, f"round{r}")
+                rows.append({"round": r, "env": env_rate, "fwd_bwd": fwd_bwd_rate, "inference": inference_rate,
+                             "bound": bound, "seconds": seconds, "sps": {c: batch / s["update"]
+                                                                         for c, s in seconds.items()}})
+                print(f"round {r}/{args.rounds} done", flush=True)
         finally:
             os.chdir(cwd)
+
     print()
-    print(f"SPS column 1  {sps[1]:7.1f}   = {sps[1] / bound:.2f} x bound          (target >= 0.95)")
-    print(f"SPS column 2  {sps[2]:7.1f}   = {sps[2] / sps[1]:.2f} x SPS column 1   (target >= 0.60)")
-    print(f"SPS column 3  {sps[3]:7.1f}   = {sps[3] / sps[1]:.2f} x SPS column 1   (target >= 0.55)")
+    print(f"{args.env_id}, {args.num_envs} envs x {args.num_steps} steps, {args.num_minibatches} minibatches, "
+          f"{args.update_epochs} epochs; minibatch {batch // args.num_minibatches}, rollout batch {args.num_envs}")
+    print("round  env_steps/s  fwd_bwd/s  inference/s   bound | SPS c1   c2   c3 | c1/bound c2/c1 c3/c1")
+    for row in rows:
+        sps = row["sps"]
+        print(f"{row['round']:5d}  {row['env']:11,.0f}  {row['fwd_bwd']:9,.0f}  {row['inference']:11,.0f}  "
+              f"{row['bound']:6.1f} | {sps[1]:5.1f} {sps[2]:5.1f} {sps[3]:5.1f} | {sps[1] / row['bound']:8.2f} "
+              f"{sps[2] / sps[1]:5.2f} {sps[3] / sps[1]:5.2f}")
+    last = rows[-1]["seconds"]
+    for c, s in last.items():
+        print(f"  round {rows[-1]['round']}, column {c}: {s['update']:5.1f} s per update = rollout "
+              f"{s['rollout']:5.1f} s + SGD {s['sgd']:5.1f} s + other {s['update'] - s['rollout'] - s['sgd']:4.1f} s")
+
+    def median(values) -> float:
+        return float(np.median(list(values)))
+    c1_bound = median(row["sps"][1] / row["bound"] for row in rows)
+    c2_c1 = median(row["sps"][2] / row["sps"][1] for row in rows)
+    c3_c1 = median(row["sps"][3] / row["sps"][1] for row in rows)
+    print()
+    print(f"median bound {median(row['bound'] for row in rows):.1f} agent steps/s; median SPS: "
+          + ", ".join(f"column {c} {median(row['sps'][c] for row in rows):.1f}" for c in (1, 2, 3)))
+    print(f"SPS column 1 / bound         {c1_bound:.2f}   (target >= 0.95)")
+    print(f"SPS column 2 / SPS column 1  {c2_c1:.2f}   (target >= 0.60)")
+    print(f"SPS column 3 / SPS column 1  {c3_c1:.2f}   (target >= 0.55)")
 
 
 if __name__ == "__main__":

@@ -221,7 +221,9 @@ def take_rows(batch: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         n, c, h, w = batch.shape
         flat = batch.permute(0, 2, 3, 1).reshape(n, h * w * c)  # a view: the rows are contiguous (h, w, c)
         return torch.index_select(flat, 0, rows).view(-1, h, w, c).permute(0, 3, 1, 2)
-    return torch.index_select(batch.reshape(batch.shape[0], -1), 0, rows).view(-1, *batch.shape[1:])
+    if not batch.is_contiguous():  # no 2-D view without copying the whole batch
+        return batch[rows]
+    return torch.index_select(batch.view(batch.shape[0], -1), 0, rows).view(-1, *batch.shape[1:])
 
 
 def format_duration(seconds: float) -> str:

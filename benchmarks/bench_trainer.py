@@ -40,14 +40,15 @@ from ppo_pnn_memento import keep_freed_memory, train  # noqa: E402
 class Args:
     env_id: str = "BreakoutNoFrameskip-v4"
     """game to benchmark"""
-    num_envs: int = 50
-    """parallel envs (thesis: 50)"""
-    num_steps: int = 100
-    """rollout fragment length (thesis: 100)"""
-    num_minibatches: int = 10
-    """minibatches per epoch (thesis: 10 of 500)"""
-    update_epochs: int = 10
-    """SGD epochs (thesis: 10)"""
+    # the thesis config: the trainer's defaults
+    num_envs: int = TrainArgs.num_envs
+    """parallel envs"""
+    num_steps: int = TrainArgs.num_steps
+    """rollout fragment length"""
+    num_minibatches: int = TrainArgs.num_minibatches
+    """minibatches per epoch"""
+    update_epochs: int = TrainArgs.update_epochs
+    """SGD epochs"""
     rounds: int = 3
     """measured rounds, each: the three rates, then one update of each column"""
     env_steps: int = 10_000
@@ -73,7 +74,8 @@ def measure_env_rate(args: Args) -> float:
 
 def measure_model_rates(args: Args, num_actions: int) -> tuple[float, float]:
     model = PNN((4, 84, 84), num_actions, 1)
-    optimizer = torch.optim.Adam(model.trainable_parameters(), lr=5e-5, eps=1e-5, fused=True)  # as the trainer's
+    optimizer = torch.optim.Adam(model.trainable_parameters(), lr=TrainArgs.learning_rate, eps=1e-5,
+                                 fused=True)  # as the trainer's
     minibatch = args.num_envs * args.num_steps // args.num_minibatches
     # frames stored channels-last, as the trainer keeps its batch
     obs = torch.randint(0, 256, (minibatch, 4, 84, 84), dtype=torch.uint8).contiguous(memory_format=torch.channels_last)
@@ -125,7 +127,7 @@ def update_seconds(run_dir: Path) -> dict:
     return {part: float(last[f"perf/{part}_seconds"]) for part in ("update", "rollout", "sgd")}
 
 
-def run_columns(args: Args, common: dict, parents: dict, tag: str) -> tuple[dict, dict]:
+def run_columns(common: dict, parents: dict, tag: str) -> tuple[dict, dict]:
     """One one-update run per column, column c > 1 from column c-1's checkpoint in `parents` (empty: the run just
     made); returns ({column: seconds}, {column: run dir})."""
     seconds, dirs = {}, {}
@@ -154,12 +156,12 @@ def main(args: Args) -> None:
         os.chdir(tmp)
         try:
             make_buffer(args, Path(tmp) / "buffer.npz")
-            _, parents = run_columns(args, common, {}, "warmup")  # warm process; checkpoints for columns 2, 3
+            _, parents = run_columns(common, {}, "warmup")  # warm process; checkpoints for columns 2, 3
             for r in range(1, args.rounds + 1):
                 env_rate = measure_env_rate(args)
                 fwd_bwd_rate, inference_rate = measure_model_rates(args, num_actions)
                 bound = 1 / (1 / env_rate + args.update_epochs / fwd_bwd_rate + 1 / inference_rate)
-                seconds, _ = run_columns(args, common, parents, f"round{r}")
+                seconds, _ = run_columns(common, parents, f"round{r}")
                 rows.append({"round": r, "env": env_rate, "fwd_bwd": fwd_bwd_rate, "inference": inference_rate,
                              "bound": bound, "seconds": seconds, "sps": {c: batch / s["update"]
                                                                          for c, s in seconds.items()}})

@@ -578,13 +578,22 @@ class MementoAtariVectorEnv(VectorEnv):
                 "agent_steps": buf.agent_steps.copy(), "frames": buf.frames.copy()}
 
     # -- plumbing ---------------------------------------------------------------------------------------------
+    def _died(self, w: int) -> WorkerError:
+        p = self._procs[w]
+        p.join(timeout=1.0)
+        return WorkerError(f"{self.env_id}: worker {w} died (exit code {p.exitcode})")
+
+    def _send(self, w: int, msg) -> None:
+        try:
+            self._conns[w].send(msg)
+        except OSError:  # a dead worker's pipe is broken: BrokenPipeError, ConnectionResetError
+            raise self._died(w) from None
+
     def _recv(self, w: int):
         try:
             status, res = self._conns[w].recv()
         except (EOFError, OSError):
-            p = self._procs[w]
-            p.join(timeout=1.0)
-            raise WorkerError(f"{self.env_id}: worker {w} died (exit code {p.exitcode})") from None
+            raise self._died(w) from None
         if status != "ok":
             raise WorkerError(f"{self.env_id}: worker {w}: {res}")
         return res
@@ -593,8 +602,8 @@ class MementoAtariVectorEnv(VectorEnv):
         self._check_open()
         if self._blocks:
             return [_dispatch(self._blocks[0], cmd, arg)]
-        for c in self._conns:
-            c.send((cmd, arg))
+        for w in range(len(self._conns)):
+            self._send(w, (cmd, arg))
         return [self._recv(w) for w in range(len(self._conns))]
 
     def _check_open(self) -> None:
@@ -618,7 +627,7 @@ class MementoAtariVectorEnv(VectorEnv):
             replies = {w: _dispatch(self._blocks[0], cmd, make_arg(idx)) for w, idx in groups.items()}
         else:
             for w, idx in groups.items():
-                self._conns[w].send((cmd, make_arg(idx)))
+                self._send(w, (cmd, make_arg(idx)))
             replies = {w: self._recv(w) for w in groups}
         for w, idx in groups.items():
             results.update(zip(idx, replies[w] or [None] * len(idx)))

@@ -248,6 +248,7 @@ def test_worker_errors_are_one_line_and_do_not_hang():
     assert "\n" not in str(e.value) and "worker 0" in str(e.value)
     envs.step(np.zeros(2, np.int64))  # the worker survived the bad command
     os.kill(envs._procs[1].pid, signal.SIGKILL)
+    envs._procs[1].join(timeout=5.0)  # dead before the send: the pipe is broken, not just silent
     with pytest.raises(me.WorkerError) as e:
         envs.step(np.zeros(2, np.int64))
     assert "died" in str(e.value) and "\n" not in str(e.value)

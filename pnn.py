@@ -78,17 +78,17 @@ class PNNBlock(nn.Module):
             return F.conv2d(x, weight, bias, self.W.stride, padding=left)
         return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)
 
-    def lateral(self, h_earlier: list[torch.Tensor]) -> torch.Tensor:
-        """sum_t V_{t:c} alpha_{t:c} h_t, with alpha folded into V's weight: V(alpha h) = (alpha W_V) h + b_V."""
-        out = None
-        for t, V in enumerate(self.V):
-            weight = self.alpha[t] * V.weight
-            layer = F.conv2d if weight.dim() == 4 else F.linear  # 1x1 conv (conv layers) or Linear (heads)
-            term = layer(h_earlier[t], weight, V.bias)
-            out = term if out is None else out + term
-        return out
+    def lateral(self, h_earlier: torch.Tensor) -> torch.Tensor:
+        """sum_t V_{t:c} alpha_{t:c} h_t as one layer over the earlier columns' activations concatenated along
+        channels (features in the heads): [alpha_1 W_V1 | alpha_2 W_V2 | ...] [h_1; h_2; ...] + sum_t b_Vt
+        (one conv and no sum of per-column outputs: ~10% of a column-3 SGD step)."""
+        weights = [self.alpha[t] * V.weight for t, V in enumerate(self.V)]
+        weight = weights[0] if len(weights) == 1 else torch.cat(weights, 1)
+        bias = self.V[0].bias if len(self.V) == 1 else torch.stack([V.bias for V in self.V]).sum(0)
+        layer = F.conv2d if weight.dim() == 4 else F.linear  # 1x1 conv (conv layers) or Linear (heads)
+        return layer(h_earlier, weight, bias)
 
-    def forward(self, h_own: torch.Tensor, h_earlier: list[torch.Tensor] | None,
+    def forward(self, h_own: torch.Tensor, h_earlier: torch.Tensor | None,
                 input_scale: float = 1.0) -> torch.Tensor:
         if self.A is None:
             # W (s x) = (s W) x: the first layer takes the frames' 1/255 scaling into its weight (no pass over x)
@@ -137,7 +137,7 @@ class Column(nn.Module):
         self.policy_head = PNNBlock(head(num_actions), lateral_fc, num_earlier, False, alpha_init, 0.01)
         self.value_head = PNNBlock(head(1), lateral_fc, num_earlier, False, alpha_init, 1.0)
 
-    def features(self, x: torch.Tensor, laterals: list[list[torch.Tensor]] | None,
+    def features(self, x: torch.Tensor, laterals: list[torch.Tensor] | None,
                  input_scale: float = 1.0) -> list[torch.Tensor]:
         """The input of every layer after the first: [h^(1), ..., h^(L)], the last one flattened for the heads;
         the network's input is `input_scale * x`."""
@@ -152,7 +152,7 @@ class Column(nn.Module):
             hiddens.append(h)
         return hiddens
 
-    def heads(self, h: torch.Tensor, lateral: list[torch.Tensor] | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def heads(self, h: torch.Tensor, lateral: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         return self.policy_head(h, lateral), self.value_head(h, lateral).squeeze(-1)
 
 
@@ -232,27 +232,30 @@ class PNN(nn.Module):
             return obs.contiguous(memory_format=torch.channels_last).float(), 1.0 / 255.0
         return obs.float(), 1.0
 
-    def _laterals(self, hiddens: list[list[torch.Tensor]]) -> list[list[torch.Tensor]] | None:
-        # hiddens[t][l] (column t, layer l) -> laterals[l][t]: per layer, the earlier columns' activations
+    def _laterals(self, hiddens: list[list[torch.Tensor]]) -> list[torch.Tensor] | None:
+        # hiddens[t][l] (column t, layer l) -> laterals[l]: per layer, the earlier columns' activations
+        # concatenated along channels (dim 1), column 1 first; cat keeps the channels-last layout
         if not hiddens:
             return None
-        return [[h[layer] for h in hiddens] for layer in range(len(hiddens[0]))]
+        return [hiddens[0][layer] if len(hiddens) == 1 else torch.cat([h[layer] for h in hiddens], 1)
+                for layer in range(len(hiddens[0]))]
 
-    def _lateral_inputs(self, x: torch.Tensor, input_scale: float, c: int) -> list[list[torch.Tensor]] | None:
+    def _lateral_inputs(self, x: torch.Tensor, input_scale: float, c: int) -> list[torch.Tensor] | None:
         hiddens: list[list[torch.Tensor]] = []
         with torch.no_grad():  # frozen columns: no graph
             for t in range(c):
                 hiddens.append(self.columns[t].features(x, self._laterals(hiddens), input_scale))
         return self._laterals(hiddens)
 
-    def lateral_inputs(self, obs: torch.Tensor, column: int = -1) -> list[list[torch.Tensor]] | None:
-        """Activations of the frozen columns < `column` that its adapters read, laterals[layer][earlier column]
-        (each (batch, ...), layers after the first); None for column 1."""
+    def lateral_inputs(self, obs: torch.Tensor, column: int = -1) -> list[torch.Tensor] | None:
+        """Activations of the frozen columns < `column` that its adapters read: laterals[layer] is the input of
+        layer `layer + 1` of every earlier column, concatenated along dim 1 (column 1's channels first), batch
+        first; None for column 1."""
         c = self._column_index(column)
         return self._lateral_inputs(*self._preprocess(obs), c) if c > 0 else None
 
     def forward(self, obs: torch.Tensor, column: int = -1,
-                laterals: list[list[torch.Tensor]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                laterals: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         c = self._column_index(column)
         x, input_scale = self._preprocess(obs)
         if laterals is None and c > 0:

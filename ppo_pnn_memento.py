@@ -353,7 +353,7 @@ def train(args: Args) -> dict:
         else:
             next_obs_np, _ = envs.reset(seed=args.seed)
         next_obs = torch.as_tensor(next_obs_np, device=device).clone()
-        lateral_store = None  # per layer, per frozen column: activations of the whole rollout batch
+        lateral_store = None  # per layer: the frozen columns' activations (concatenated) over the whole batch
         recent_scores = collections.deque(state["recent_scores"], maxlen=args.score_window_episodes)
         num_updates = args.total_timesteps // args.batch_size
 
@@ -393,13 +393,12 @@ def train(args: Args) -> dict:
                         action = torch.distributions.Categorical(logits=logits).sample()
                         if laterals is not None:
                             if lateral_store is None:
-                                lateral_store = [[torch.empty((args.batch_size, *h.shape[1:]), device=device).to(
+                                lateral_store = [torch.empty((args.batch_size, *h.shape[1:]), device=device).to(
                                     memory_format=torch.channels_last if h.dim() == 4 else torch.contiguous_format)
-                                    for h in layer] for layer in laterals]
+                                    for h in laterals]
                             rows = slice(step * args.num_envs, (step + 1) * args.num_envs)  # = rows of b_obs
-                            for layer, stored in zip(laterals, lateral_store):
-                                for h, store in zip(layer, stored):
-                                    store[rows] = h
+                            for h, store in zip(laterals, lateral_store):
+                                store[rows] = h
                     actions[step], values[step], old_logits[step] = action, value, logits
                     logprobs[step] = torch.log_softmax(logits, -1).gather(1, action[:, None]).squeeze(1)
                     next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
@@ -440,8 +439,7 @@ def train(args: Args) -> dict:
                 for epoch in range(args.update_epochs):
                     epoch_kls, epoch_stats = [], collections.defaultdict(list)
                     for mb in torch.randperm(args.batch_size, device=device).split(args.minibatch_size):
-                        laterals = ([[take_rows(h, mb) for h in layer] for layer in b_laterals]
-                                    if b_laterals is not None else None)
+                        laterals = [take_rows(h, mb) for h in b_laterals] if b_laterals is not None else None
                         logits, new_value = model(take_rows(b_obs, mb), laterals=laterals)
                         new_logp_all = torch.log_softmax(logits, -1)
                         new_logprob = new_logp_all.gather(1, b_actions[mb, None]).squeeze(1)

@@ -112,7 +112,13 @@ def test_cached_laterals_give_the_same_outputs_and_gradients():
     model = PNN(ATARI, 6, 3)
     obs = atari_batch()
     laterals = model.lateral_inputs(obs)
-    assert [[tuple(h.shape[:1]) for h in layer] for layer in laterals] == [[(6,), (6,)]] * 3
+    # per layer, both frozen columns' activations side by side along channels; conv ones stay channels-last
+    assert [tuple(h.shape) for h in laterals] == [(6, 32, 21, 21), (6, 64, 11, 11), (6, 512)]
+    assert all(h.is_contiguous(memory_format=torch.channels_last) for h in laterals[:2])
+    for layer, h in enumerate(laterals):
+        own = [model.columns[t].features(obs.contiguous(memory_format=torch.channels_last).float(), None if t == 0
+               else model.lateral_inputs(obs, 1), 1 / 255)[layer] for t in range(2)]
+        assert torch.equal(h, torch.cat(own, 1))
     direct = model(obs)
     cached = model(obs, laterals=laterals)
     assert torch.equal(direct[0], cached[0]) and torch.equal(direct[1], cached[1])

@@ -191,9 +191,11 @@ def main(args: Args) -> None:
     print()
     print(f"median bound {median(row['bound'] for row in rows):.1f} agent steps/s; median SPS: "
           + ", ".join(f"column {c} {median(row['sps'][c] for row in rows):.1f}" for c in (1, 2, 3)))
-    print(f"SPS column 1 / bound         {c1_bound:.2f}   (target >= 0.95)")
-    print(f"SPS column 2 / SPS column 1  {c2_c1:.2f}   (target >= 0.60)")
-    print(f"SPS column 3 / SPS column 1  {c3_c1:.2f}   (target >= 0.55)")
+    # three decimals and the verdict from the unrounded median: 0.548 must not read as a met 0.55
+    for name, value, target in (("SPS column 1 / bound       ", c1_bound, 0.95),
+                                ("SPS column 2 / SPS column 1", c2_c1, 0.60),
+                                ("SPS column 3 / SPS column 1", c3_c1, 0.55)):
+        print(f"{name}  {value:.3f}   (target >= {target:.2f}: {'met' if value >= target else 'missed'})")
 
 
 if __name__ == "__main__":

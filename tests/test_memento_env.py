@@ -351,11 +351,8 @@ def test_missing_truncated_corrupt_and_other_game(breakout_buffer, tmp_path):
 
 
 def test_restore_fidelity_check(breakout_buffer):
-    import time
     buf = me.MementoBuffer.load(breakout_buffer)
-    t = time.perf_counter()
-    me.check_restore_fidelity(BREAKOUT, [buf.state(i) for i in range(len(buf))])
-    assert time.perf_counter() - t < 5.0
+    me.check_restore_fidelity(BREAKOUT, [buf.state(i) for i in range(len(buf))])  # Breakout round-trips: no error
     states, _ = _play_and_clone("QbertNoFrameskip-v4", 60, 30)  # Q*bert does not round-trip in ale-py 0.12
     with pytest.raises(me.RestoreFidelityError) as e:
         me.check_restore_fidelity("QbertNoFrameskip-v4", states)

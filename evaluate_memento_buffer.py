@@ -1,8 +1,8 @@
 """evaluate_memento_buffer.py — stage 2 of Memento-PNN: evaluate one PNN column on full games and write the
 Memento buffer that the next column trains from (thesis Sec. 3.2.2 and 3.3.1, eqs. 3.2-3.3).
 
-    python evaluate_memento_buffer.py --checkpoint runs/base/checkpoint.pt --output runs/base/buffer.npz
-    python evaluate_memento_buffer.py --checkpoint runs/col2/checkpoint.pt --column 2 \
+    python evaluate_memento_buffer.py --checkpoint runs/base/best.pt --output runs/base/buffer.npz
+    python evaluate_memento_buffer.py --checkpoint runs/col2/best.pt --column 2 \
         --memento-buffer runs/base/buffer.npz --output runs/col2/buffer.npz
     # scale-out: N independent jobs (e.g. a SLURM array), then one merge
     python evaluate_memento_buffer.py --checkpoint ... --num-shards 4 --shard-index $i --output shard$i.npz
@@ -66,7 +66,8 @@ import torch
 import tyro
 
 import memento_env
-from memento_env import MementoBuffer, check_restore_fidelity, check_same_game, make_vector_env, sha256_file, atomic_write
+from memento_env import (MementoBuffer, atomic_write, check_restore_fidelity, check_same_game, make_vector_env,
+                         sha256_file)
 from pnn import PNN, load_checkpoint
 
 TOOL = "evaluate_memento_buffer.py"
@@ -556,7 +557,7 @@ def prepare(args: Args) -> Setup:
         raise EvaluatorError(f"{ckpt_path}: field 'env' is missing or not an env_info dict, expected the training "
                              f"env's env_info (env_id, num_actions, preprocessing)")
     env_id = env_info["env_id"]
-    memento_env.atari_spec(env_id)  # EnvError unless an ale-py Atari id (states are cloned/restored)
+    spec = memento_env.atari_spec(env_id)  # EnvError unless an ale-py Atari id (states are cloned/restored)
     arch = ckpt["model"]["architecture"]
     num_columns = int(arch.get("num_columns", 0))
     column = num_columns if args.column is None else args.column
@@ -570,15 +571,14 @@ def prepare(args: Args) -> Setup:
                   "noop_max": int(preprocessing.get("noop_max", 30)),
                   "frame_skip": int(preprocessing.get("frame_skip", 4))}
     # the env this checkpoint was trained on, as memento_env would build it now
-    check_same_game(env_info, memento_env.atari_env_info(memento_env.atari_spec(env_id), env_kwargs["frame_skip"],
-                                                         env_kwargs["noop_max"]), f"{ckpt_path} (field 'env')")
+    check_same_game(env_info, memento_env.atari_env_info(spec, env_kwargs["frame_skip"], env_kwargs["noop_max"]),
+                    f"{ckpt_path} (field 'env')")
 
     source = {"source_buffer": None, "source_buffer_sha256": None}
     if args.memento_buffer is not None:
         if Path(args.memento_buffer).resolve() == output.resolve():
             raise EvaluatorError(f"--output {output}: is the --memento-buffer itself, expected a new path")
-        buf = MementoBuffer.load(args.memento_buffer, expect_env_info=env_info)  # other game -> one-line error
-        check_same_game(env_info, buf.metadata, f"--memento-buffer {args.memento_buffer}")
+        MementoBuffer.load(args.memento_buffer, expect_env_info=env_info)  # other game -> one-line error
         source = {"source_buffer": str(Path(args.memento_buffer).resolve()),
                   "source_buffer_sha256": sha256_file(args.memento_buffer)}
 
@@ -604,7 +604,7 @@ def group_sizes(num_envs: int, env_groups: int) -> list[int]:
 
 
 def make_envs(setup: Setup):
-    """The evaluation env groups and the start-state stream; all checked against the checkpoint's env_info."""
+    """The evaluation env groups and the start-state stream (prepare() checked the game against the checkpoint)."""
     a = setup.args
     sizes = group_sizes(a.num_envs, a.env_groups)
     cpus = os.cpu_count() or 1
@@ -614,7 +614,6 @@ def make_envs(setup: Setup):
             # worker processes split between the groups; the env's seed is irrelevant (start states are restored)
             groups.append(make_vector_env(setup.env_id, size, a.seed + g, memento_buffer=a.memento_buffer,
                                           num_workers=max(1, min(size, cpus // len(sizes))), **setup.env_kwargs))
-            check_same_game(setup.env_info, groups[-1].env_info, f"{setup.ckpt_path} (field 'env') vs the built env")
         if tuple(groups[0].single_observation_space.shape) != tuple(setup.model.obs_shape):
             raise EvaluatorError(f"{setup.ckpt_path}: model obs_shape {setup.model.obs_shape}, expected the env's "
                                  f"{tuple(groups[0].single_observation_space.shape)}")

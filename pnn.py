@@ -256,12 +256,19 @@ class PNN(nn.Module):
 
     def forward(self, obs: torch.Tensor, column: int = -1,
                 laterals: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        logits, value, _ = self.forward_with_laterals(obs, column, laterals)
+        return logits, value
+
+    def forward_with_laterals(self, obs: torch.Tensor, column: int = -1, laterals: list[torch.Tensor] | None = None
+                              ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor] | None]:
+        """forward() and the frozen columns' activations it read (= lateral_inputs(obs, column)), from one pass
+        over the input: a rollout keeps them for every PPO epoch."""
         c = self._column_index(column)
         x, input_scale = self._preprocess(obs)
         if laterals is None and c > 0:
             laterals = self._lateral_inputs(x, input_scale, c)
         hiddens = self.columns[c].features(x, laterals, input_scale)
-        return self.columns[c].heads(hiddens[-1], laterals[-1] if laterals else None)
+        return (*self.columns[c].heads(hiddens[-1], laterals[-1] if laterals else None), laterals)
 
     # ----- checkpoints -----------------------------------------------------------------------------------------
     @classmethod

@@ -388,12 +388,12 @@ def train(args: Args) -> dict:
                     obs[step] = next_obs
                     with torch.no_grad():
                         # the frozen columns' activations: for this step's action, and kept for every epoch
-                        laterals = model.lateral_inputs(next_obs)
-                        logits, value = model(next_obs, laterals=laterals)
+                        logits, value, laterals = model.forward_with_laterals(next_obs)
                         action = torch.distributions.Categorical(logits=logits).sample()
                         if laterals is not None:
                             if lateral_store is None:
-                                lateral_store = [torch.empty((args.batch_size, *h.shape[1:]), device=device).to(
+                                lateral_store = [torch.empty(
+                                    (args.batch_size, *h.shape[1:]), device=device,
                                     memory_format=torch.channels_last if h.dim() == 4 else torch.contiguous_format)
                                     for h in laterals]
                             rows = slice(step * args.num_envs, (step + 1) * args.num_envs)  # = rows of b_obs

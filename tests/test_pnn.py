@@ -119,7 +119,10 @@ def test_cached_laterals_give_the_same_outputs_and_gradients():
         own = [model.columns[t].features(obs.contiguous(memory_format=torch.channels_last).float(), None if t == 0
                else model.lateral_inputs(obs, 1), 1 / 255)[layer] for t in range(2)]
         assert torch.equal(h, torch.cat(own, 1))
+    *with_laterals, returned = model.forward_with_laterals(obs)  # the rollout's call: outputs and activations
+    assert len(returned) == 3 and all(torch.equal(r, h) for r, h in zip(returned, laterals))
     direct = model(obs)
+    assert torch.equal(with_laterals[0], direct[0]) and torch.equal(with_laterals[1], direct[1])
     cached = model(obs, laterals=laterals)
     assert torch.equal(direct[0], cached[0]) and torch.equal(direct[1], cached[1])
     (cached[0].sum() + cached[1].sum()).backward()

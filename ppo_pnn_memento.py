@@ -339,12 +339,15 @@ def train(args: Args) -> dict:
         metrics = MetricsLog(run_dir / "metrics.jsonl", wandb_run)
 
         # ---- rollout storage
-        obs_dtype = torch.uint8 if len(obs_shape) == 3 else torch.float32
-        obs = torch.zeros((args.num_steps, args.num_envs, *obs_shape), dtype=obs_dtype, device=device)
+        if len(obs_shape) == 3:  # frames stored channels-last, the convs' layout: no conversion per minibatch
+            c, h, w = obs_shape
+            obs = torch.zeros((args.num_steps, args.num_envs, h, w, c), dtype=torch.uint8, device=device
+                              ).permute(0, 1, 4, 2, 3)
+        else:
+            obs = torch.zeros((args.num_steps, args.num_envs, *obs_shape), device=device)
         actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
         old_logits = torch.zeros((args.num_steps, args.num_envs, num_actions), device=device)
-        logprobs, rewards, dones, values = (torch.zeros((args.num_steps, args.num_envs), device=device)
-                                            for _ in range(4))
+        rewards, dones, values = (torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(3))
 
         if resume_ckpt is not None and resume_ckpt.get("env_states"):
             # the games continue exactly where the interrupted run left them
@@ -388,8 +391,9 @@ def train(args: Args) -> dict:
                     obs[step] = next_obs
                     with torch.no_grad():
                         # the frozen columns' activations: for this step's action, and kept for every epoch
-                        logits, value, laterals = model.forward_with_laterals(next_obs)
-                        action = torch.distributions.Categorical(logits=logits).sample()
+                        logits, value, laterals = model.forward_with_laterals(obs[step])
+                        # = Categorical(logits).sample() without the distribution object's checks (~1 ms a step)
+                        action = torch.multinomial(torch.softmax(logits, -1), 1).squeeze(1)
                         if laterals is not None:
                             if lateral_store is None:
                                 lateral_store = [torch.empty(
@@ -400,10 +404,9 @@ def train(args: Args) -> dict:
                             for h, store in zip(laterals, lateral_store):
                                 store[rows] = h
                     actions[step], values[step], old_logits[step] = action, value, logits
-                    logprobs[step] = torch.log_softmax(logits, -1).gather(1, action[:, None]).squeeze(1)
                     next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
                     state["global_step"] += args.num_envs
-                    next_obs = torch.as_tensor(next_obs_np, device=device).clone()
+                    next_obs = torch.as_tensor(next_obs_np, device=device)  # a fresh array from the vector env
                     rewards[step] = torch.as_tensor(reward, device=device, dtype=torch.float32)
                     dones[step] = torch.as_tensor(np.logical_or(terminated, truncated), device=device,
                                                   dtype=torch.float32)
@@ -417,6 +420,8 @@ def train(args: Args) -> dict:
                                 "charts/episodic_length": int(episode["l"][i])})
 
                 rollout_seconds = time.time() - update_start
+                # log pi_old(a|s) of the whole fragment in one op (not one per step)
+                logprobs = torch.log_softmax(old_logits, -1).gather(2, actions[..., None]).squeeze(2)
 
                 # ---- GAE (the frame-cap truncation is treated as an episode end, as in CleanRL)
                 with torch.no_grad():
@@ -424,9 +429,7 @@ def train(args: Args) -> dict:
                 advantages, returns = compute_gae(rewards, values, dones, next_value, args.gamma, args.gae_lambda)
 
                 # ---- PPO update of the trainable column
-                b_obs = obs.reshape(-1, *obs_shape)
-                if b_obs.dim() == 4:  # frames once in channels-last: every minibatch gather then keeps that layout
-                    b_obs = b_obs.contiguous(memory_format=torch.channels_last)
+                b_obs = obs.reshape(-1, *obs_shape)  # a view; frames stay channels-last through every gather
                 b_actions, b_logprobs = actions.reshape(-1), logprobs.reshape(-1)
                 b_old_logits = old_logits.reshape(-1, num_actions)
                 b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)

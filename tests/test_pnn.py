@@ -221,3 +221,18 @@ def test_fast_forward_equals_the_plain_eq_3_1(obs_shape, batch):
             ref_logits, ref_value = reference_forward(model, obs, c)
             torch.testing.assert_close(logits, ref_logits, rtol=1e-4, atol=1e-5)
             torch.testing.assert_close(value, ref_value, rtol=1e-4, atol=1e-5)
+
+
+def test_fast_gradients_equal_the_plain_eq_3_1():
+    # the trainable column's gradients through the fast paths (zero-extended kernel for conv2's asymmetric
+    # ZeroPad2d, matrix product for conv3, concatenated adapters) match the plain layers'
+    torch.manual_seed(5)
+    model = PNN(ATARI, 6, 3, alpha_init=0.5)
+    obs = atari_batch()
+    params = model.trainable_parameters()
+    grads = []
+    for forward in (lambda: model(obs), lambda: reference_forward(model, obs, 2)):
+        logits, value = forward()
+        grads.append(torch.autograd.grad((logits ** 2).sum() + value.sum(), params))
+    for (name, _), fast, plain in zip([(n, p) for n, p in model.named_parameters() if p.requires_grad], *grads):
+        torch.testing.assert_close(fast, plain, rtol=1e-4, atol=1e-6, msg=lambda m: f"{name}: {m}")

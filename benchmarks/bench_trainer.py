@@ -8,11 +8,13 @@ env_steps_per_s is the vector env with random actions, fwd_bwd_samples_per_s one
 (forward, backward, Adam) and inference_samples_per_s a column-1 rollout forward over all envs. Targets:
 SPS(column 1) >= 0.95 x bound, SPS(column 2) >= 0.6 x SPS(column 1), SPS(column 3) >= 0.55 x SPS(column 1).
 
-A shared machine's speed drifts by tens of percent over minutes, so the figures are taken in rounds: each round
-measures the three rates and then one training update of each column (a fresh one-update run: column 1 from
-scratch, columns 2 and 3 from the warm-up runs' checkpoints), and every ratio is taken within a round. The table
-shows each round; the verdict uses the medians over rounds. A warm-up round (not counted) comes first: in a warm
-process a run's first update is as fast as its later ones, which it is not in a cold one.
+A shared machine's speed drifts by tens of percent over minutes, so the figures are taken in rounds, and within
+a round in a mirrored order that cancels a linear drift: the three rates, one training update of each column in
+the order 1, 2, 3, 3, 2, 1 (each a fresh one-update run: column 1 from scratch, columns 2 and 3 from the warm-up
+runs' checkpoints), the three rates again. A column's time is the mean of its two updates, the bound's the mean
+of its two measurements, and every ratio is taken within a round. The table shows each round; the verdict uses
+the medians over rounds. A warm-up round (not counted) comes first: in a warm process a run's first update is as
+fast as its later ones, which it is not in a cold one.
 """
 
 from __future__ import annotations
@@ -100,7 +102,7 @@ def measure_model_rates(args: Args, num_actions: int) -> tuple[float, float]:
         start, reps = time.perf_counter(), 100
         for _ in range(reps):
             logits, _ = model(rollout_obs)
-            torch.distributions.Categorical(logits=logits).sample()
+            torch.multinomial(torch.softmax(logits, -1), 1)  # the trainer's sampling
     inference_rate = reps * args.num_envs / (time.perf_counter() - start)
     return fwd_bwd_rate, inference_rate
 
@@ -127,17 +129,28 @@ def update_seconds(run_dir: Path) -> dict:
     return {part: float(last[f"perf/{part}_seconds"]) for part in ("update", "rollout", "sgd")}
 
 
-def run_columns(common: dict, parents: dict, tag: str) -> tuple[dict, dict]:
-    """One one-update run per column, column c > 1 from column c-1's checkpoint in `parents` (empty: the run just
-    made); returns ({column: seconds}, {column: run dir})."""
+def run_columns(common: dict, parents: dict, tag: str, order=(1, 2, 3)) -> tuple[dict, dict]:
+    """One one-update run per entry of `order`, column c > 1 from column c-1's checkpoint in `parents` (empty: the
+    runs just made); returns ({column: [seconds of each of its runs]}, {column: run dir})."""
     seconds, dirs = {}, {}
-    for column in (1, 2, 3):
+    for k, column in enumerate(order):
         extra = {} if column == 1 else {"init_checkpoint": f"{(parents or dirs)[column - 1]}/latest.pt",
                                         "memento_buffer": "buffer.npz"}
-        summary = train(TrainArgs(**common, exp_name=f"bench_{tag}_c{column}", **extra))
+        summary = train(TrainArgs(**common, exp_name=f"bench_{tag}_{k}_c{column}", **extra))
         dirs[column] = Path(summary["run_dir"])
-        seconds[column] = update_seconds(dirs[column])
+        seconds.setdefault(column, []).append(update_seconds(dirs[column]))
     return seconds, dirs
+
+
+def mean_parts(runs: list[dict]) -> dict:
+    return {part: float(np.mean([r[part] for r in runs])) for part in runs[0]}
+
+
+def bound_seconds_per_step(args: Args, num_actions: int) -> tuple[float, dict]:
+    """The bound's seconds per agent step, 1/env + epochs/fwd_bwd + 1/inference, and the three rates."""
+    rates = {"env": measure_env_rate(args)}
+    rates["fwd_bwd"], rates["inference"] = measure_model_rates(args, num_actions)
+    return 1 / rates["env"] + args.update_epochs / rates["fwd_bwd"] + 1 / rates["inference"], rates
 
 
 def main(args: Args) -> None:
@@ -158,13 +171,13 @@ def main(args: Args) -> None:
             make_buffer(args, Path(tmp) / "buffer.npz")
             _, parents = run_columns(common, {}, "warmup")  # warm process; checkpoints for columns 2, 3
             for r in range(1, args.rounds + 1):
-                env_rate = measure_env_rate(args)
-                fwd_bwd_rate, inference_rate = measure_model_rates(args, num_actions)
-                bound = 1 / (1 / env_rate + args.update_epochs / fwd_bwd_rate + 1 / inference_rate)
-                seconds, _ = run_columns(common, parents, f"round{r}")
-                rows.append({"round": r, "env": env_rate, "fwd_bwd": fwd_bwd_rate, "inference": inference_rate,
-                             "bound": bound, "seconds": seconds, "sps": {c: batch / s["update"]
-                                                                         for c, s in seconds.items()}})
+                before, rates_before = bound_seconds_per_step(args, num_actions)
+                runs, _ = run_columns(common, parents, f"round{r}", order=(1, 2, 3, 3, 2, 1))
+                after, rates_after = bound_seconds_per_step(args, num_actions)
+                seconds = {c: mean_parts(runs[c]) for c in (1, 2, 3)}
+                rows.append({"round": r, **{k: (rates_before[k] + rates_after[k]) / 2 for k in rates_before},
+                             "bound": 2 / (before + after), "seconds": seconds,
+                             "sps": {c: batch / s["update"] for c, s in seconds.items()}})
                 print(f"round {r}/{args.rounds} done", flush=True)
         finally:
             os.chdir(cwd)
@@ -172,6 +185,7 @@ def main(args: Args) -> None:
     print()
     print(f"{args.env_id}, {args.num_envs} envs x {args.num_steps} steps, {args.num_minibatches} minibatches, "
           f"{args.update_epochs} epochs; minibatch {batch // args.num_minibatches}, rollout batch {args.num_envs}")
+    print("(rates: mean of the measurements before and after the round's runs; SPS: mean time of a column's two runs)")
     print("round  env_steps/s  fwd_bwd/s  inference/s   bound | SPS c1   c2   c3 | c1/bound c2/c1 c3/c1")
     for row in rows:
         sps = row["sps"]
@@ -180,7 +194,7 @@ def main(args: Args) -> None:
               f"{sps[2] / sps[1]:5.2f} {sps[3] / sps[1]:5.2f}")
     last = rows[-1]["seconds"]
     for c, s in last.items():
-        print(f"  round {rows[-1]['round']}, column {c}: {s['update']:5.1f} s per update = rollout "
+        print(f"  round {rows[-1]['round']}, column {c} (mean of 2): {s['update']:5.1f} s per update = rollout "
               f"{s['rollout']:5.1f} s + SGD {s['sgd']:5.1f} s + other {s['update'] - s['rollout'] - s['sgd']:4.1f} s")
 
     def median(values) -> float:

@@ -76,12 +76,15 @@ class PNNBlock(nn.Module):
                             bias)[:, :, None, None]
         if left == right == top == bottom:  # symmetric: the conv pads itself (no padded copy of the input)
             return F.conv2d(x, weight, bias, self.W.stride, padding=left)
-        # asymmetric (conv2's (1, 2, 1, 2)): the conv pads max(top, bottom) and max(left, right) itself and the
-        # kernel gets zero rows/columns on the sides padded less: the same windows and sums, bit for bit, without
-        # a padded copy of the input and its gradient (~10% of a column-1 SGD step)
-        pad_h, pad_w = max(top, bottom), max(left, right)
-        weight = F.pad(weight, (pad_w - left, pad_w - right, pad_h - top, pad_h - bottom))
-        return F.conv2d(x, weight, bias, self.W.stride, padding=(pad_h, pad_w))
+        if x.device.type == "cpu":
+            # asymmetric (conv2's (1, 2, 1, 2)): the conv pads max(top, bottom) and max(left, right) itself and the
+            # kernel gets zero rows/columns on the sides padded less: the same windows and sums (bitwise on CPU)
+            # without a padded copy of the input and its gradient (~10% of a column-1 SGD step; measured on CPU
+            # only, so GPUs keep the padded copy)
+            pad_h, pad_w = max(top, bottom), max(left, right)
+            weight = F.pad(weight, (pad_w - left, pad_w - right, pad_h - top, pad_h - bottom))
+            return F.conv2d(x, weight, bias, self.W.stride, padding=(pad_h, pad_w))
+        return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)
 
     def lateral(self, h_earlier: torch.Tensor) -> torch.Tensor:
         """sum_t V_{t:c} alpha_{t:c} h_t as one layer over the earlier columns' activations concatenated along

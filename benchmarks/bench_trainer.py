@@ -8,13 +8,13 @@ env_steps_per_s is the vector env with random actions, fwd_bwd_samples_per_s one
 (forward, backward, Adam) and inference_samples_per_s a column-1 rollout forward over all envs. Targets:
 SPS(column 1) >= 0.95 x bound, SPS(column 2) >= 0.6 x SPS(column 1), SPS(column 3) >= 0.55 x SPS(column 1).
 
-A shared machine's speed drifts by tens of percent over minutes, so the figures are taken in rounds, and within
-a round in a mirrored order that cancels a linear drift: the three rates, one training update of each column in
-the order 1, 2, 3, 3, 2, 1 (each a fresh one-update run: column 1 from scratch, columns 2 and 3 from the warm-up
-runs' checkpoints), the three rates again. A column's time is the mean of its two updates, the bound's the mean
-of its two measurements, and every ratio is taken within a round. The table shows each round; the verdict uses
-the medians over rounds. A warm-up round (not counted) comes first: in a warm process a run's first update is as
-fast as its later ones, which it is not in a cold one.
+A shared machine's speed drifts by tens of percent over minutes, so the figures are taken in rounds, and within a
+round in a mirrored order that cancels a linear drift: the three rates, one training update of each column in the
+order 1, 2, 3, 3, 2, 1 (each a fresh one-update run: column 1 from scratch, columns 2 and 3 from the warm-up runs'
+checkpoints), the three rates again. A column's time is the mean of its two updates, the bound's the mean of its
+two measurements' seconds per step (the rates shown are harmonic means), and every ratio is taken within a round.
+The table shows each round; the verdict uses the medians over rounds. A warm-up round (not counted) comes first:
+in a warm process a run's first update is as fast as its later ones, which it is not in a cold one.
 """
 
 from __future__ import annotations
@@ -175,7 +175,8 @@ def main(args: Args) -> None:
                 runs, _ = run_columns(common, parents, f"round{r}", order=(1, 2, 3, 3, 2, 1))
                 after, rates_after = bound_seconds_per_step(args, num_actions)
                 seconds = {c: mean_parts(runs[c]) for c in (1, 2, 3)}
-                rows.append({"round": r, **{k: (rates_before[k] + rates_after[k]) / 2 for k in rates_before},
+                # rates as harmonic means (mean seconds per sample): the bound then follows from the printed rates
+                rows.append({"round": r, **{k: 2 / (1 / rates_before[k] + 1 / rates_after[k]) for k in rates_before},
                              "bound": 2 / (before + after), "seconds": seconds,
                              "sps": {c: batch / s["update"] for c, s in seconds.items()}})
                 print(f"round {r}/{args.rounds} done", flush=True)
@@ -185,7 +186,8 @@ def main(args: Args) -> None:
     print()
     print(f"{args.env_id}, {args.num_envs} envs x {args.num_steps} steps, {args.num_minibatches} minibatches, "
           f"{args.update_epochs} epochs; minibatch {batch // args.num_minibatches}, rollout batch {args.num_envs}")
-    print("(rates: mean of the measurements before and after the round's runs; SPS: mean time of a column's two runs)")
+    print("(rates: harmonic mean of the measurements before and after the round's runs; SPS: from the mean time of a "
+          "column's two runs)")
     print("round  env_steps/s  fwd_bwd/s  inference/s   bound | SPS c1   c2   c3 | c1/bound c2/c1 c3/c1")
     for row in rows:
         sps = row["sps"]

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pnn import PNN, CheckpointError, count_parameters, load_checkpoint, save_checkpoint
+from pnn import PNN, CheckpointError, PNNBlock, count_parameters, load_checkpoint, save_checkpoint
 
 ATARI = (4, 84, 84)
 ROOT = Path(__file__).resolve().parents[1]
@@ -236,3 +236,18 @@ def test_fast_gradients_equal_the_plain_eq_3_1():
         grads.append(torch.autograd.grad((logits ** 2).sum() + value.sum(), params))
     for (name, _), fast, plain in zip([(n, p) for n, p in model.named_parameters() if p.requires_grad], *grads):
         torch.testing.assert_close(fast, plain, rtol=1e-4, atol=1e-6, msg=lambda m: f"{name}: {m}")
+
+
+@pytest.mark.parametrize("pad,stride,kernel", [((1, 2, 1, 2), 2, 4), ((2, 1, 2, 1), 2, 4), ((2, 0, 1, 3), 3, 3),
+                                               ((0, 3, 2, 0), 1, 5), ((1, 1, 0, 2), 2, 4)])
+def test_asymmetric_padding_equals_zero_pad_then_conv(pad, stride, kernel):
+    # PNNBlock.layer's padded conv without the padded copy: bitwise equal to ZeroPad2d + Conv2d on CPU
+    torch.manual_seed(6)
+    block = PNNBlock(lambda: torch.nn.Conv2d(8, 16, kernel, stride), lambda: torch.nn.Conv2d(8, 8, 1), 0, True,
+                     0.01, 1.0, pad)
+    x = torch.relu(torch.randn(5, 8, 21, 21)).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        fast = block.layer(block.W.weight, block.W.bias, x)
+        plain = block.W(torch.nn.functional.pad(x, pad))
+    assert fast.shape == plain.shape
+    assert torch.equal(fast, plain)

@@ -5,8 +5,9 @@ first (heads included), a lateral adapter that reads the same layer's input of a
 
     h_c^(l+1) = Phi( W_c h_c^(l) + A_c Phi( sum_{t<c} V_{t:c} alpha_{t:c} h_t^(l) ) )        (eq. 3.1)
 
-Earlier columns are frozen. Their activations do not depend on the trainable column, so a trainer can compute
-them once per batch (`lateral_inputs`) and pass them to `forward(..., laterals=...)` in every PPO epoch.
+Earlier columns are frozen. Their activations do not depend on the trainable column, so a trainer can keep them
+from the rollout (`forward_with_laterals`, or `lateral_inputs` alone) and pass them to `forward(..., laterals=...)`
+in every PPO epoch.
 
 Columns are indexed from 0 in code; command lines, logs and files number them from 1 ("context 1").
 

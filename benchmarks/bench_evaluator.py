@@ -1,7 +1,7 @@
 """Evaluator throughput beside the raw vector-env stepping rate, in one run on the same envs (issue 4).
 
     python benchmarks/bench_evaluator.py                       # Breakout, 64 envs, a random column-1 PNN
-    python benchmarks/bench_evaluator.py --num-envs 32 --seconds 30 --checkpoint runs/base/checkpoint.pt
+    python benchmarks/bench_evaluator.py --num-envs 32 --seconds 30 --checkpoint runs/base/best.pt
 
 Prints agent steps/s of (a) the raw vector env with uniform random actions, (b) the evaluator's loop
 (`run_episodes`: batched inference, epsilon-greedy, clone on rising return, restores at episode starts) on the

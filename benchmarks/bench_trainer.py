@@ -52,7 +52,7 @@ class Args:
     update_epochs: int = TrainArgs.update_epochs
     """SGD epochs"""
     rounds: int = 3
-    """measured rounds, each: the three rates, then one update of each column"""
+    """measured rounds, each: the three rates, one update per column in the order 1, 2, 3, 3, 2, 1, the rates again"""
     env_steps: int = 10_000
     """agent steps for the raw env rate, per round"""
 

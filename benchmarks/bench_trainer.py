@@ -7,6 +7,9 @@ bound = 1 / (1/env_steps_per_s + update_epochs/fwd_bwd_samples_per_s + 1/inferen
 env_steps_per_s is the vector env with random actions, fwd_bwd_samples_per_s one column-1 PPO minibatch step
 (forward, backward, Adam) and inference_samples_per_s a column-1 rollout forward over all envs. Targets:
 SPS(column 1) >= 0.95 x bound, SPS(column 2) >= 0.6 x SPS(column 1), SPS(column 3) >= 0.55 x SPS(column 1).
+A second table gives columns 2 and 3 their own bound in the same way (their SGD step on cached frozen
+activations, their rollout forward through all columns): bound_c2 / bound_c1 and bound_c3 / bound_c1 are the
+ratios a trainer with no overhead at all would reach, i.e. what the model's own cost allows.
 
 A shared machine's speed drifts by tens of percent over minutes, so the figures are taken in rounds, and within a
 round in a mirrored order that cancels a linear drift: the three rates, one training update of each column in the
@@ -74,34 +77,38 @@ def measure_env_rate(args: Args) -> float:
         envs.close()
 
 
-def measure_model_rates(args: Args, num_actions: int) -> tuple[float, float]:
-    model = PNN((4, 84, 84), num_actions, 1)
+def measure_model_rates(args: Args, num_actions: int, num_columns: int = 1) -> tuple[float, float]:
+    """(fwd_bwd, inference) samples/s of the last column of a `num_columns`-column PNN: one PPO minibatch step on
+    the frozen columns' cached activations (as the trainer's SGD), and one rollout forward over all envs."""
+    model = PNN((4, 84, 84), num_actions, num_columns)
     optimizer = torch.optim.Adam(model.trainable_parameters(), lr=TrainArgs.learning_rate, eps=1e-5,
                                  fused=True)  # as the trainer's
     minibatch = args.num_envs * args.num_steps // args.num_minibatches
     # frames stored channels-last, as the trainer keeps its batch
     obs = torch.randint(0, 256, (minibatch, 4, 84, 84), dtype=torch.uint8).contiguous(memory_format=torch.channels_last)
     actions = torch.randint(0, num_actions, (minibatch,))
+    with torch.no_grad():
+        laterals = model.lateral_inputs(obs)  # None for column 1
 
     def fwd_bwd():
-        logits, value = model(obs)
+        logits, value = model(obs, laterals=laterals)
         loss = -torch.log_softmax(logits, -1).gather(1, actions[:, None]).mean() + value.pow(2).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
 
     fwd_bwd()
-    start, reps = time.perf_counter(), 20  # ~2 s: long enough to average over the machine's short-term swings
+    start, reps = time.perf_counter(), 20  # ~2 s for column 1: long enough to average the machine's short swings
     for _ in range(reps):
         fwd_bwd()
     fwd_bwd_rate = reps * minibatch / (time.perf_counter() - start)
 
     rollout_obs = obs[: args.num_envs]
     with torch.no_grad():
-        model(rollout_obs)
+        model.forward_with_laterals(rollout_obs)
         start, reps = time.perf_counter(), 100
         for _ in range(reps):
-            logits, _ = model(rollout_obs)
+            logits, _, _ = model.forward_with_laterals(rollout_obs)  # all columns, as in the trainer's rollout
             torch.multinomial(torch.softmax(logits, -1), 1)  # the trainer's sampling
     inference_rate = reps * args.num_envs / (time.perf_counter() - start)
     return fwd_bwd_rate, inference_rate
@@ -146,11 +153,18 @@ def mean_parts(runs: list[dict]) -> dict:
     return {part: float(np.mean([r[part] for r in runs])) for part in runs[0]}
 
 
-def bound_seconds_per_step(args: Args, num_actions: int) -> tuple[float, dict]:
-    """The bound's seconds per agent step, 1/env + epochs/fwd_bwd + 1/inference, and the three rates."""
+def bound_seconds_per_step(args: Args, num_actions: int) -> tuple[dict, dict]:
+    """Per column c: the seconds per agent step of its bound, 1/env + epochs/fwd_bwd_c + 1/inference_c, and the
+    rates (column 1's are the issue's bound; columns 2 and 3 show what their SPS could be with no trainer
+    overhead: their own model cost)."""
     rates = {"env": measure_env_rate(args)}
-    rates["fwd_bwd"], rates["inference"] = measure_model_rates(args, num_actions)
-    return 1 / rates["env"] + args.update_epochs / rates["fwd_bwd"] + 1 / rates["inference"], rates
+    seconds = {}
+    for column in (1, 2, 3):
+        fwd_bwd, inference = measure_model_rates(args, num_actions, column)
+        suffix = "" if column == 1 else f"_c{column}"
+        rates[f"fwd_bwd{suffix}"], rates[f"inference{suffix}"] = fwd_bwd, inference
+        seconds[column] = 1 / rates["env"] + args.update_epochs / fwd_bwd + 1 / inference
+    return seconds, rates
 
 
 def main(args: Args) -> None:
@@ -177,7 +191,8 @@ def main(args: Args) -> None:
                 seconds = {c: mean_parts(runs[c]) for c in (1, 2, 3)}
                 # rates as harmonic means (mean seconds per sample): the bound then follows from the printed rates
                 rows.append({"round": r, **{k: 2 / (1 / rates_before[k] + 1 / rates_after[k]) for k in rates_before},
-                             "bound": 2 / (before + after), "seconds": seconds,
+                             "bound": 2 / (before[1] + after[1]), "seconds": seconds,
+                             "column_bounds": {c: 2 / (before[c] + after[c]) for c in (1, 2, 3)},
                              "sps": {c: batch / s["update"] for c, s in seconds.items()}})
                 print(f"round {r}/{args.rounds} done", flush=True)
         finally:
@@ -194,6 +209,15 @@ def main(args: Args) -> None:
         print(f"{row['round']:5d}  {row['env']:11,.0f}  {row['fwd_bwd']:9,.0f}  {row['inference']:11,.0f}  "
               f"{row['bound']:6.1f} | {sps[1]:5.1f} {sps[2]:5.1f} {sps[3]:5.1f} | {sps[1] / row['bound']:8.2f} "
               f"{sps[2] / sps[1]:5.2f} {sps[3] / sps[1]:5.2f}")
+    print()
+    print("each column's own bound (its SGD step and rollout forward measured like column 1's; env rate as above):")
+    print("round  fwd_bwd/s c2    c3  inference/s c2    c3 | bound c1    c2    c3 | SPS/bound c1   c2   c3 | "
+          "bound c2/c1 c3/c1")
+    for row in rows:
+        b, sps = row["column_bounds"], row["sps"]
+        print(f"{row['round']:5d}  {row['fwd_bwd_c2']:12,.0f} {row['fwd_bwd_c3']:5,.0f}  {row['inference_c2']:14,.0f} "
+              f"{row['inference_c3']:5,.0f} | {b[1]:8.1f} {b[2]:5.1f} {b[3]:5.1f} | {sps[1] / b[1]:12.2f} "
+              f"{sps[2] / b[2]:4.2f} {sps[3] / b[3]:4.2f} | {b[2] / b[1]:11.3f} {b[3] / b[1]:5.3f}")
     last = rows[-1]["seconds"]
     for c, s in last.items():
         print(f"  round {rows[-1]['round']}, column {c} (mean of 2): {s['update']:5.1f} s per update = rollout "
@@ -205,6 +229,9 @@ def main(args: Args) -> None:
     c2_c1 = median(row["sps"][2] / row["sps"][1] for row in rows)
     c3_c1 = median(row["sps"][3] / row["sps"][1] for row in rows)
     print()
+    print("with no trainer overhead at all (each column at its own bound) the ratios would be "
+          f"c2/c1 {median(r['column_bounds'][2] / r['column_bounds'][1] for r in rows):.3f} and "
+          f"c3/c1 {median(r['column_bounds'][3] / r['column_bounds'][1] for r in rows):.3f} (medians)")
     print(f"median bound {median(row['bound'] for row in rows):.1f} agent steps/s; median SPS: "
           + ", ".join(f"column {c} {median(row['sps'][c] for row in rows):.1f}" for c in (1, 2, 3)))
     # three decimals and the verdict from the unrounded median: 0.548 must not read as a met 0.55

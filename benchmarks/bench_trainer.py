@@ -191,8 +191,8 @@ def main(args: Args) -> None:
                 seconds = {c: mean_parts(runs[c]) for c in (1, 2, 3)}
                 # rates as harmonic means (mean seconds per sample): the bound then follows from the printed rates
                 rows.append({"round": r, **{k: 2 / (1 / rates_before[k] + 1 / rates_after[k]) for k in rates_before},
-                             "bound": 2 / (before[1] + after[1]), "seconds": seconds,
-                             "column_bounds": {c: 2 / (before[c] + after[c]) for c in (1, 2, 3)},
+                             "seconds": seconds,
+                             "column_bounds": {c: 2 / (before[c] + after[c]) for c in (1, 2, 3)},  # [1]: the bound
                              "sps": {c: batch / s["update"] for c, s in seconds.items()}})
                 print(f"round {r}/{args.rounds} done", flush=True)
         finally:
@@ -205,9 +205,9 @@ def main(args: Args) -> None:
           "column's two runs)")
     print("round  env_steps/s  fwd_bwd/s  inference/s   bound | SPS c1   c2   c3 | c1/bound c2/c1 c3/c1")
     for row in rows:
-        sps = row["sps"]
+        sps, bound = row["sps"], row["column_bounds"][1]
         print(f"{row['round']:5d}  {row['env']:11,.0f}  {row['fwd_bwd']:9,.0f}  {row['inference']:11,.0f}  "
-              f"{row['bound']:6.1f} | {sps[1]:5.1f} {sps[2]:5.1f} {sps[3]:5.1f} | {sps[1] / row['bound']:8.2f} "
+              f"{bound:6.1f} | {sps[1]:5.1f} {sps[2]:5.1f} {sps[3]:5.1f} | {sps[1] / bound:8.2f} "
               f"{sps[2] / sps[1]:5.2f} {sps[3] / sps[1]:5.2f}")
     print()
     print("each column's own bound (its SGD step and rollout forward measured like column 1's; env rate as above):")
@@ -225,14 +225,14 @@ def main(args: Args) -> None:
 
     def median(values) -> float:
         return float(np.median(list(values)))
-    c1_bound = median(row["sps"][1] / row["bound"] for row in rows)
+    c1_bound = median(row["sps"][1] / row["column_bounds"][1] for row in rows)
     c2_c1 = median(row["sps"][2] / row["sps"][1] for row in rows)
     c3_c1 = median(row["sps"][3] / row["sps"][1] for row in rows)
     print()
     print("with no trainer overhead at all (each column at its own bound) the ratios would be "
           f"c2/c1 {median(r['column_bounds'][2] / r['column_bounds'][1] for r in rows):.3f} and "
           f"c3/c1 {median(r['column_bounds'][3] / r['column_bounds'][1] for r in rows):.3f} (medians)")
-    print(f"median bound {median(row['bound'] for row in rows):.1f} agent steps/s; median SPS: "
+    print(f"median bound {median(row['column_bounds'][1] for row in rows):.1f} agent steps/s; median SPS: "
           + ", ".join(f"column {c} {median(row['sps'][c] for row in rows):.1f}" for c in (1, 2, 3)))
     # three decimals and the verdict from the unrounded median: 0.548 must not read as a met 0.55
     for name, value, target in (("SPS column 1 / bound       ", c1_bound, 0.95),

@@ -22,13 +22,13 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
 import tyro
 
-from memento_env import MementoBuffer, check_same_game, make_vector_env, sha256_file
+from memento_env import MementoBuffer, atomic_write, check_same_game, make_vector_env, sha256_file
 from pnn import PNN, load_checkpoint, save_checkpoint
 
 
@@ -46,10 +46,17 @@ class Args:
     """use the GPU when one is available"""
     wandb_mode: Literal["online", "offline", "disabled"] = "offline"
     """wandb mode: offline needs no account or network (`wandb sync runs/<run>/wandb/offline-run-*` later)"""
-    wandb_project: str = "memento-pnn"
-    """the wandb project name"""
+    wandb_project: Annotated[str, tyro.conf.arg(aliases=("--wandb-project-name",))] = "memento-pnn"
+    """the wandb project name (--wandb-project-name: CleanRL's name for it)"""
     wandb_entity: str | None = None
     """the entity (team) of the wandb project"""
+    wandb_group: str | None = None
+    """the wandb group of this run (e.g. one pipeline: a game's columns and evaluations)"""
+    wandb_job_type: str | None = None
+    """the wandb job type of this run (e.g. the stage: train_c1, train_c2)"""
+    torch_threads: int = 0
+    """torch intra-op threads (0: torch's default, one per core: the trainer is learning-bound, its SGD uses them
+    all; the evaluator defaults to 1 because its emulators need the cores)"""
 
     # Environment and stage inputs
     env_id: str | None = None
@@ -61,14 +68,22 @@ class Args:
     add_column: bool = True
     """with --memento-buffer: add a new PNN column (Memento-PNN); --no-add-column keeps training the last
     column (the single-column Memento agent)"""
+    allow_foreign_buffer: bool = False
+    """accept a --memento-buffer that was not made from --init-checkpoint's last column (or a checkpoint in its
+    lineage): a deliberate experiment, recorded in the lineage as foreign_buffer"""
     resume: str | None = None
-    """continue an interrupted run from its runs/<run>/latest.pt (all other flags are taken from it)"""
+    """continue an interrupted run from its runs/<run>/latest.pt; the other flags come from it, and only
+    --total-timesteps, the wandb flags, --save-every-updates, --torch-threads and the plateau flags may change"""
     total_timesteps: int = 100_000_000
     """total agent steps (over all envs) of this run (Sec. 4.1.2: 100M after the checkpoint)"""
     max_episode_frames: int = 108_000
     """emulator frames after which a game is truncated"""
     clip_rewards: bool = True
     """train on sign-clipped rewards (episode statistics are always raw)"""
+    minatar_sticky_action_prob: float = 0.1
+    """MinAtar benchmark setting: probability of repeating the last action (ignored for Atari)"""
+    minatar_difficulty_ramping: bool = True
+    """MinAtar benchmark setting: games speed up as they go on (ignored for Atari)"""
 
     # PPO (Table 4.1 and RLlib's Atari PPO)
     learning_rate: float = 5e-5
@@ -81,8 +96,9 @@ class Args:
     """rollout fragment length per env and update (Table 4.1: 100)"""
     num_minibatches: int = 10
     """minibatches per epoch (5000 / 10 = SGD batch 500, Table 4.1)"""
-    update_epochs: int = 10
-    """SGD epochs per batch (RLlib num_sgd_iter)"""
+    update_epochs: int = 15
+    """SGD epochs per batch (RLlib num_sgd_iter): 15 in the thesis's own run config (RLlib's tuned Atari example
+    has 10)"""
     gamma: float = 0.99
     """discount factor (Table 4.1)"""
     gae_lambda: float = 0.95
@@ -95,6 +111,10 @@ class Args:
     """initial coefficient beta of the KL penalty (Table 4.1)"""
     kl_target: float = 0.01
     """KL target d_target for adapting beta (Table 4.1, eq. 2.32)"""
+    kl_adaptation: Literal["rllib", "eq2.32"] = "rllib"
+    """rule adapting beta after each update: rllib (RLlib's update_kl, which produced the thesis's numbers:
+    x1.5 above 2 d_target, x0.5 below d_target / 2) or eq2.32 (as the thesis writes it: x2 above 1.5 d_target,
+    /2 below d_target / 1.5)"""
     ent_coef: float = 0.01
     """entropy bonus coefficient"""
     vf_coef: float = 1.0
@@ -110,9 +130,10 @@ class Args:
 
     # Checkpoints and plateau
     save_every_updates: int = 10
-    """write latest.pt every this many updates (and always at exit)"""
+    """write latest.pt every this many updates (and at exit, unless aborted in the middle of an update)"""
     score_window_episodes: int = 100
-    """episodes in the moving average of the game score (best.pt and plateau detection)"""
+    """episodes in the moving average of the game score; best.pt and the plateau detection start once this many
+    games have finished"""
     plateau_window_steps: int = 10_000_000
     """a plateau: no improvement of the smoothed game score over this many agent steps"""
     plateau_min_improvement: float = 0.01
@@ -155,6 +176,19 @@ def adapt_kl_coeff(kl_coeff: float, kl: float, kl_target: float) -> float:
     return kl_coeff
 
 
+def adapt_kl_coeff_rllib(kl_coeff: float, kl: float, kl_target: float) -> float:
+    """RLlib's PPO update_kl, the rule the thesis's runs used: beta x1.5 when the KL is above 2 d_target,
+    x0.5 when below d_target / 2."""
+    if kl > 2.0 * kl_target:
+        return kl_coeff * 1.5
+    if kl < 0.5 * kl_target:
+        return kl_coeff * 0.5
+    return kl_coeff
+
+
+KL_ADAPTATION = {"rllib": adapt_kl_coeff_rllib, "eq2.32": adapt_kl_coeff}
+
+
 def plateau_reached(history: list[tuple[int, float]], window_steps: int, min_improvement: float) -> bool:
     """True when the best smoothed score of the last `window_steps` agent steps is no more than
     `min_improvement` (relative) above the best one before that window (Fig. 3.2a, detected instead of by eye)."""
@@ -166,10 +200,91 @@ def plateau_reached(history: list[tuple[int, float]], window_steps: int, min_imp
     return recent <= before + min_improvement * abs(before)
 
 
+# ----- stage inputs and resume: what may be combined ---------------------------------------------------------------
+# flags a resume may change: how long the run goes on, where it reports, how it runs; not what it learns
+RESUME_MAY_CHANGE = ("total_timesteps", "wandb_mode", "wandb_project", "wandb_entity", "wandb_group",
+                     "wandb_job_type", "save_every_updates", "stop_on_plateau", "plateau_window_steps",
+                     "plateau_min_improvement", "torch_threads")
+# a flag's value before it existed: a checkpoint written by an older trainer resumes the way it ran
+VALUE_BEFORE_THE_FLAG = {"kl_adaptation": "eq2.32"}
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def same_value(a, b) -> bool:
+    # a checkpoint or args.json may hold a tuple flag as a list
+    return (list(a) if isinstance(a, (list, tuple)) else a) == (list(b) if isinstance(b, (list, tuple)) else b)
+
+
+def resume_args(given: Args, saved: dict) -> Args:
+    """The interrupted run's args with the command line's changes. A flag counts as given when its value differs
+    from Args()'s default and from the run's; only RESUME_MAY_CHANGE may differ, any other is refused."""
+    defaults = asdict(Args())
+    unknown = sorted(set(saved) - set(defaults))
+    if unknown:
+        raise SystemExit(f"error: --resume {given.resume}: field 'args.{unknown[0]}' is not a flag of this "
+                         f"trainer, expected a checkpoint written by ppo_pnn_memento.py")
+    run = {**defaults, **VALUE_BEFORE_THE_FLAG, **saved}
+    for name, value in asdict(given).items():
+        if name == "resume" or same_value(value, defaults[name]) or same_value(value, run[name]):
+            continue
+        if name not in RESUME_MAY_CHANGE:
+            raise SystemExit(f"error: --resume {given.resume}: {flag(name)} is {value!r}, the run has {run[name]!r} "
+                             f"(field 'args.{name}'); a resume may change only "
+                             f"{', '.join(flag(n) for n in RESUME_MAY_CHANGE)} (start a new run for the rest)")
+        run[name] = value
+    return Args(**{**run, "resume": given.resume})
+
+
+def lineage_sha256s(checkpoint_sha256: str, ckpt: dict) -> list[str]:
+    """sha256 of a checkpoint and of every parent checkpoint its lineage names, nearest first."""
+    shas, lineage = [checkpoint_sha256], ckpt.get("lineage")
+    while isinstance(lineage, dict):
+        if lineage.get("parent_checkpoint_sha256"):
+            shas.append(lineage["parent_checkpoint_sha256"])
+        lineage = lineage.get("parent_lineage")
+    return shas
+
+
+def foreign_buffer_reason(provenance: dict, ckpt: dict, checkpoint_sha256: str) -> str | None:
+    """Why a Memento buffer is not the previous stage's output for this checkpoint (None: it is). Sec. 3.3.1: the
+    buffer holds where the checkpoint's last column plateaued, so it is made from that checkpoint (or one in its
+    lineage, e.g. the base a continued run started from) with its last column."""
+    made_from = provenance.get("checkpoint_sha256")
+    if made_from not in lineage_sha256s(checkpoint_sha256, ckpt):
+        return (f"field 'provenance.checkpoint_sha256' is {str(made_from)[:12]}..., expected "
+                f"{checkpoint_sha256[:12]}... (the checkpoint's sha256) or a parent checkpoint in its lineage")
+    last_column = ckpt["model"]["architecture"]["num_columns"]
+    if provenance.get("column") != last_column:
+        return (f"field 'provenance.column' is {provenance.get('column')}, expected {last_column} "
+                f"(the checkpoint's last column)")
+    return None
+
+
+def drop_records_after(path: Path, global_step: int) -> int:
+    """Keep the metrics.jsonl records up to `global_step`, the checkpoint a resume starts from (atomic rewrite):
+    the updates after it are run again, so their records would appear twice. Returns how many were dropped."""
+    if not path.exists():
+        return 0
+    lines = path.read_text().splitlines()
+    kept = []
+    for line in lines:
+        try:
+            if json.loads(line)["global_step"] <= global_step:
+                kept.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):  # a line torn by a kill: dropped
+            pass
+    if len(kept) < len(lines):
+        atomic_write(path, lambda f: f.write("".join(line + "\n" for line in kept).encode()))
+    return len(lines) - len(kept)
+
+
 # ----- run bookkeeping ----------------------------------------------------------------------------------------------
 class StopFlag:
     """First Ctrl-C (or SIGTERM, e.g. SLURM preemption) stops after the current update and writes latest.pt;
-    a second one aborts at once (the last periodic latest.pt stays usable)."""
+    a second one aborts at once, and latest.pt stays the last one written at the end of an update."""
 
     def __init__(self):
         self.requested = False
@@ -226,6 +341,9 @@ def take_rows(batch: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     return torch.index_select(batch.view(batch.shape[0], -1), 0, rows).view(-1, *batch.shape[1:])
 
 
+ETA_WINDOW_UPDATES = 10  # the ETA uses the mean time of this many recent updates, not the noisy last one
+
+
 def format_duration(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
@@ -247,9 +365,9 @@ def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
 def train(args: Args) -> dict:
     keep_freed_memory()
     resume_ckpt = None
-    if args.resume:  # everything but the path comes from the interrupted run's checkpoint
+    if args.resume:  # the interrupted run's args, with the changes a resume may make
         resume_ckpt = load_checkpoint(args.resume)
-        args = Args(**{**resume_ckpt["args"], "resume": args.resume})
+        args = resume_args(args, resume_ckpt["args"])
 
     # ---- stage inputs: the parent checkpoint and the Memento buffer must agree with each other and the env id
     parent = load_checkpoint(args.init_checkpoint) if args.init_checkpoint and resume_ckpt is None else None
@@ -260,12 +378,19 @@ def train(args: Args) -> dict:
     if source_env is not None and source_env["env_id"] != env_id:
         raise SystemExit(f"error: {args.resume or args.init_checkpoint}: field 'env.env_id' is "
                          f"{source_env['env_id']}, expected {env_id} (--env-id)")
-    buffer_sha256 = None
+    buffer_sha256 = foreign_buffer = None
+    parent_sha256 = sha256_file(args.init_checkpoint) if parent is not None else None
     if args.memento_buffer:
         if source_env is None:
             raise SystemExit("error: --memento-buffer needs --init-checkpoint (the column whose buffer it is)")
-        MementoBuffer.load(args.memento_buffer, expect_env_info=source_env)  # one-line BufferError if not
+        buffer = MementoBuffer.load(args.memento_buffer, expect_env_info=source_env)  # one-line BufferError if not
         buffer_sha256 = sha256_file(args.memento_buffer)
+        if parent is not None:  # a new stage (a resume was checked when its run started)
+            reason = foreign_buffer_reason(buffer.metadata.get("provenance") or {}, parent, parent_sha256)
+            if reason is not None and not args.allow_foreign_buffer:
+                raise SystemExit(f"error: --memento-buffer {args.memento_buffer} was not made from --init-checkpoint "
+                                 f"{args.init_checkpoint}: {reason} (--allow-foreign-buffer uses it anyway)")
+            foreign_buffer = reason is not None
     elif not args.add_column and args.init_checkpoint is None:
         raise SystemExit("error: --no-add-column needs --init-checkpoint")
     mode = ("base" if not args.init_checkpoint else "continued_base" if not args.memento_buffer
@@ -279,10 +404,16 @@ def train(args: Args) -> dict:
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     # ---- environments (memento_env.py: deepmind stack, or a Memento env when a buffer is given)
+    # MinAtar's benchmark settings go only to MinAtar ids (an Atari env takes no such arguments)
+    minatar = (dict(sticky_action_prob=args.minatar_sticky_action_prob,
+                    difficulty_ramping=args.minatar_difficulty_ramping) if env_id.startswith("MinAtar/") else {})
     envs = make_vector_env(env_id, args.num_envs, args.seed, memento_buffer=args.memento_buffer,
                            episodic_life=True, clip_rewards=args.clip_rewards,
-                           max_episode_frames=args.max_episode_frames)
+                           max_episode_frames=args.max_episode_frames, **minatar)
+    previous_threads = torch.get_num_threads()
     try:
+        if args.torch_threads > 0:
+            torch.set_num_threads(args.torch_threads)
         if source_env is not None:
             check_same_game(source_env, envs.env_info, where=args.resume or args.init_checkpoint)
         obs_shape = envs.single_observation_space.shape
@@ -294,7 +425,7 @@ def train(args: Args) -> dict:
         elif parent is not None:
             model = PNN.from_checkpoint(parent, expect={"obs_shape": obs_shape, "num_actions": num_actions})
             if mode == "memento_pnn":
-                model.add_column(seed=args.seed)
+                model.add_column(seed=args.seed, alpha_init=args.alpha_init)  # Sec. 3.1: alpha in {1, 0.1, 0.01}
         else:
             model = PNN(obs_shape, num_actions, 1, args.alpha_init, args.mlp_hidden, seed=args.seed)
         model = model.to(device)
@@ -305,20 +436,27 @@ def train(args: Args) -> dict:
         column = model.num_columns  # 1-based number of the trained column
 
         lineage = {"mode": mode, "parent_checkpoint": args.init_checkpoint,
-                   "parent_checkpoint_sha256": sha256_file(args.init_checkpoint) if parent else None,
+                   "parent_checkpoint_sha256": parent_sha256,
                    "memento_buffer": args.memento_buffer, "memento_buffer_sha256": buffer_sha256,
+                   "foreign_buffer": foreign_buffer,
                    "parent_lineage": parent.get("lineage") if parent else None}
 
         # ---- run folder, state, wandb
         state = {"global_step": 0, "update": 0, "kl_coeff": args.kl_coeff, "best_score": -math.inf,
                  "best_update": None, "plateau_step": None, "recent_scores": [], "score_history": [],
-                 "wandb_id": None}
+                 "wandb_id": None, "episodes": 0}
         if resume_ckpt is not None:
             run_dir = Path(args.resume).parent
             optimizer.load_state_dict(resume_ckpt["optimizer"])
             state.update(resume_ckpt["train_state"])
             lineage = resume_ckpt["lineage"]
             torch.set_rng_state(resume_ckpt["rng"]["torch"])
+            # the updates after the checkpoint are run again: their records (a crash's) must not appear twice
+            dropped = drop_records_after(run_dir / "metrics.jsonl", state["global_step"])
+            if dropped:
+                print(f"resume: dropped {dropped} metrics.jsonl records past step {state['global_step']:,} "
+                      f"(written after {args.resume})", flush=True)
+            atomic_write(run_dir / "args.json", lambda f: f.write(json.dumps(asdict(args), indent=2).encode()))
         else:
             run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
             run_dir = Path("runs") / run_name
@@ -326,10 +464,11 @@ def train(args: Args) -> dict:
                 raise SystemExit(f"error: {run_dir}: run folder exists already (--resume {run_dir}/latest.pt "
                                  f"continues it; --run-name picks another)")
             run_dir.mkdir(parents=True)
-            (run_dir / "args.json").write_text(json.dumps(asdict(args), indent=2))
+            atomic_write(run_dir / "args.json", lambda f: f.write(json.dumps(asdict(args), indent=2).encode()))
         import wandb
 
         wandb_run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, name=run_dir.name,
+                               group=args.wandb_group, job_type=args.wandb_job_type,
                                dir=str(run_dir), mode=args.wandb_mode, id=state["wandb_id"], resume="allow",
                                config={**asdict(args), "mode": mode, "column": column, "lineage": lineage,
                                        "env_info": envs.env_info}, settings=wandb.Settings(quiet=True))
@@ -360,7 +499,10 @@ def train(args: Args) -> dict:
         recent_scores = collections.deque(state["recent_scores"], maxlen=args.score_window_episodes)
         num_updates = args.total_timesteps // args.batch_size
 
+        latest_update = state["update"] if resume_ckpt is not None else None  # the update latest.pt holds
+
         def save(name: str) -> None:
+            nonlocal latest_update
             state["recent_scores"] = list(recent_scores)
             env_states = None
             if name == "latest.pt" and hasattr(envs, "clone_states"):
@@ -372,14 +514,19 @@ def train(args: Args) -> dict:
                             optimizer=optimizer.state_dict(), kl_coeff=state["kl_coeff"],
                             global_step=state["global_step"], update=state["update"], train_state=dict(state),
                             rng={"torch": torch.get_rng_state()}, lineage=lineage, env_states=env_states)
+            if name == "latest.pt":
+                latest_update = state["update"]
 
         print(f"{mode} | {env_id} | column {column}/{model.num_columns} | {num_updates} updates of "
               f"{args.batch_size} steps | run dir {run_dir}", flush=True)
         stop = StopFlag()
         start_time, start_step = time.time(), state["global_step"]
         last_losses: dict = {}
+        update_times = collections.deque(maxlen=ETA_WINDOW_UPDATES)
+        at_update_boundary = True  # False while an update is half done: such a state is never written
         try:
             while state["update"] < num_updates and not stop.requested:
+                at_update_boundary = False
                 state["update"] += 1
                 update_start = time.time()
                 if args.anneal_lr:
@@ -414,6 +561,7 @@ def train(args: Args) -> dict:
                         episode = infos["episode"]
                         for i in np.flatnonzero(infos["_episode"]):
                             recent_scores.append(float(episode["score"][i]))
+                            state["episodes"] += 1
                             metrics.log(state["global_step"], {
                                 "charts/episodic_return": float(episode["r"][i]),
                                 "charts/game_score": float(episode["score"][i]),
@@ -478,10 +626,10 @@ def train(args: Args) -> dict:
                             epoch_stats["loss"].append(loss.item())
 
                 sgd_seconds = time.time() - update_start - rollout_seconds
-                # eq. 2.32 on the mean KL of the last epoch (RLlib's sampled KL)
+                # beta from the mean KL of the last epoch (RLlib's sampled KL): RLlib's rule or eq. 2.32
                 measured_kl = float(np.mean(epoch_kls))
                 kl_coeff_used = state["kl_coeff"]
-                state["kl_coeff"] = adapt_kl_coeff(state["kl_coeff"], measured_kl, args.kl_target)
+                state["kl_coeff"] = KL_ADAPTATION[args.kl_adaptation](state["kl_coeff"], measured_kl, args.kl_target)
 
                 # ---- logging, best checkpoint, plateau
                 y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
@@ -501,6 +649,8 @@ def train(args: Args) -> dict:
                 smoothed = float(np.mean(recent_scores)) if recent_scores else None
                 if smoothed is not None:
                     update_metrics["charts/smoothed_game_score"] = smoothed
+                # best.pt and the plateau from a full window only: the mean of a handful of early games is noise
+                if len(recent_scores) == args.score_window_episodes:
                     state["score_history"].append((state["global_step"], smoothed))
                     if smoothed > state["best_score"]:  # strict: best.pt is the EARLIEST update at the max (Fig. 3.2a)
                         state["best_score"], state["best_update"] = smoothed, state["update"]
@@ -517,14 +667,21 @@ def train(args: Args) -> dict:
                 metrics.log(state["global_step"], update_metrics)
                 if state["update"] % args.save_every_updates == 0:
                     save("latest.pt")
+                at_update_boundary = True
 
-                eta = (num_updates - state["update"]) * (time.time() - update_start)
+                update_times.append(time.time() - update_start)
+                eta = (num_updates - state["update"]) * float(np.mean(update_times))
                 print(f"update {state['update']}/{num_updates} | step {state['global_step']:,} | score "
-                      f"{'-' if smoothed is None else f'{smoothed:.1f}'} ({len(recent_scores)} ep) | SPS {sps} | "
+                      f"{'-' if smoothed is None else f'{smoothed:.1f}'} (mean of last {len(recent_scores)}/"
+                      f"{args.score_window_episodes} ep, {state['episodes']} ep done) | SPS {sps} | "
                       f"kl {measured_kl:.4f} beta {kl_coeff_used:.3g} | ETA {format_duration(eta)}", flush=True)
         finally:
             stop.restore()
-            save("latest.pt")  # at exit, Ctrl-C included: the next run can --resume from it
+            if at_update_boundary:  # at exit, first Ctrl-C included: the next run can --resume from it
+                save("latest.pt")
+            else:  # aborted mid-update (second Ctrl-C, crash): a half-done update is never written
+                kept = "no latest.pt yet" if latest_update is None else f"latest.pt keeps update {latest_update}"
+                print(f"aborted in update {state['update']}: not saved, {kept}", file=sys.stderr, flush=True)
             metrics.close()
             wandb_run.finish()
 
@@ -536,14 +693,17 @@ def train(args: Args) -> dict:
                    "plateau_step": state["plateau_step"], "frozen_columns_unchanged": frozen_unchanged,
                    "interrupted": stop.requested and state["update"] < num_updates, **last_losses}
         best = (f"best smoothed game score {state['best_score']:.1f} at update {state['best_update']} -> "
-                f"{run_dir / 'best.pt'}" if state["best_update"] is not None else "no game finished: no best.pt")
-        print(f"\n{'interrupted' if summary['interrupted'] else 'done'}: {mode}, column {column} of {env_id}, "
-              f"{state['global_step']:,} agent steps in {format_duration(time.time() - start_time)}; {best}; "
-              f"latest -> {run_dir / 'latest.pt'}" + ("" if frozen_unchanged else " (WARNING: frozen columns changed)"),
-              flush=True)
+                f"{run_dir / 'best.pt'}" if state["best_update"] is not None else
+                f"no best.pt (it needs {args.score_window_episodes} finished games, --score-window-episodes)")
+        print(f"\n{'interrupted' if summary['interrupted'] else 'done'}: {mode}, column {column} of {env_id}; "
+              f"this session {state['global_step'] - start_step:,} agent steps in "
+              f"{format_duration(time.time() - start_time)}; run total {state['global_step']:,} of "
+              f"{args.total_timesteps:,} agent steps; {best}; latest -> {run_dir / 'latest.pt'}"
+              + ("" if frozen_unchanged else " (WARNING: frozen columns changed)"), flush=True)
         return summary
     finally:
         envs.close()
+        torch.set_num_threads(previous_threads)
 
 
 if __name__ == "__main__":
@@ -551,4 +711,6 @@ if __name__ == "__main__":
         result = train(tyro.cli(Args))
     except ValueError as e:  # one-line errors from checkpoint / buffer / env validation
         raise SystemExit(f"error: {e}")
+    except KeyboardInterrupt:  # second Ctrl-C: train() said what latest.pt holds; no traceback
+        sys.exit(130)
     sys.exit(130 if result["interrupted"] else 0)

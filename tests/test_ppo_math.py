@@ -1,9 +1,11 @@
-"""The PPO trainer's pure pieces: GAE, the adaptive KL coefficient (eq. 2.32) and plateau detection."""
+"""The PPO trainer's pure pieces: GAE, the adaptive KL coefficient (RLlib's rule and eq. 2.32) and plateau
+detection."""
 
 import pytest
 import torch
 
-from ppo_pnn_memento import adapt_kl_coeff, compute_gae, plateau_reached, take_rows
+from ppo_pnn_memento import (KL_ADAPTATION, Args, adapt_kl_coeff, adapt_kl_coeff_rllib, compute_gae,
+                             plateau_reached, take_rows)
 
 
 def test_gae_matches_a_hand_computed_fragment():
@@ -25,6 +27,20 @@ def test_gae_matches_a_hand_computed_fragment():
                                          (0.015, 0.5), (0.0151, 1.0), (0.2, 1.0)])
 def test_kl_coefficient_adapts_as_eq_2_32(kl, expected):
     assert adapt_kl_coeff(0.5, kl, kl_target=0.01) == pytest.approx(expected)
+    assert KL_ADAPTATION["eq2.32"] is adapt_kl_coeff
+
+
+# RLlib's update_kl: x1.5 strictly above 2 * target, x0.5 strictly below target / 2; 0.02 and 0.005 are exact
+# boundaries (2 * 0.01 and 0.5 * 0.01 are the same floats)
+@pytest.mark.parametrize("kl,expected", [(0.001, 0.25), (0.0049, 0.25), (0.005, 0.5), (0.0066, 0.5), (0.01, 0.5),
+                                         (0.0151, 0.5), (0.02, 0.5), (0.0201, 0.75), (0.2, 0.75)])
+def test_kl_coefficient_adapts_as_rllib_update_kl(kl, expected):
+    assert adapt_kl_coeff_rllib(0.5, kl, kl_target=0.01) == pytest.approx(expected)
+
+
+def test_defaults_are_the_thesis_runs_kl_rule_and_epochs():
+    # the thesis's numbers came from RLlib's rule and its own config's num_sgd_iter 15
+    assert KL_ADAPTATION[Args().kl_adaptation] is adapt_kl_coeff_rllib and Args().update_epochs == 15
 
 
 def test_plateau_needs_a_full_window_without_relative_improvement():

@@ -1,4 +1,5 @@
-"""ppo_pnn_memento.py on real ROMs: the four modes, refusal of mismatched inputs, resume, and PPO learning."""
+"""ppo_pnn_memento.py on real ROMs: the four modes, refusal of mismatched inputs, best.pt, run settings, resume,
+and PPO learning."""
 
 import json
 import os
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from memento_env import MementoBuffer, make_vector_env
+import ppo_pnn_memento
+from memento_env import MementoBuffer, make_vector_env, sha256_file
 from pnn import PNN, load_checkpoint
 from ppo_pnn_memento import Args, train
 
@@ -26,8 +28,9 @@ def in_tmp(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # runs/ lands in the test's folder, as in a user's working directory
 
 
-def random_play_buffer(path, env_id=GAME, num_states=4, steps=40, seed=3):
-    """A Memento buffer of mid-game states reached by random play."""
+def random_play_buffer(path, env_id=GAME, num_states=4, steps=40, seed=3, made_from=None, column=1):
+    """A Memento buffer of mid-game states reached by random play; with `made_from` (a checkpoint path) its
+    provenance names that checkpoint and `column`, as evaluate_memento_buffer.py writes it."""
     envs = make_vector_env(env_id, num_states, seed=seed)
     try:
         envs.reset(seed=seed)
@@ -35,8 +38,11 @@ def random_play_buffer(path, env_id=GAME, num_states=4, steps=40, seed=3):
         for _ in range(steps):
             envs.step(rng.integers(0, envs.single_action_space.n, num_states))
         states = envs.clone_states(list(range(num_states)))
+        provenance = {"source": "test random play"}
+        if made_from is not None:
+            provenance.update(checkpoint=str(made_from), checkpoint_sha256=sha256_file(made_from), column=column)
         MementoBuffer.from_states(states, [s["episode_return"] for s in states], envs.env_info,
-                                  {"source": "test random play"}).save(path)
+                                  provenance).save(path)
     finally:
         envs.close()
     return str(path)
@@ -71,7 +77,7 @@ def test_base_run_writes_checkpoints_metrics_and_args(base_run):
 
 
 def test_memento_pnn_adds_a_column_and_keeps_the_parent_bit_identical(base_run):
-    buffer = random_play_buffer("buffer.npz")
+    buffer = random_play_buffer("buffer.npz", made_from=f"{base_run['run_dir']}/latest.pt")
     parent = load_checkpoint(Path(base_run["run_dir"]) / "latest.pt")
     summary = train(Args(**TINY, exp_name="mpnn", init_checkpoint=f"{base_run['run_dir']}/latest.pt",
                          memento_buffer=buffer))
@@ -86,14 +92,16 @@ def test_memento_pnn_adds_a_column_and_keeps_the_parent_bit_identical(base_run):
     fresh.add_column(seed=1)
     assert not all(torch.equal(v, fresh.columns[1].state_dict()[k]) for k, v in model.columns[1].state_dict().items())
     assert ckpt["lineage"]["mode"] == "memento_pnn" and len(ckpt["lineage"]["memento_buffer_sha256"]) == 64
+    assert ckpt["lineage"]["foreign_buffer"] is False  # the buffer was made from the parent's column 1
     records = [json.loads(line) for line in (Path(summary["run_dir"]) / "metrics.jsonl").read_text().splitlines()]
     assert any(k.startswith("pnn/alpha/") for k in records[-1])
 
 
 def test_memento_agent_and_continued_base_keep_one_column(base_run):
-    buffer = random_play_buffer("buffer.npz")
+    buffer = random_play_buffer("buffer.npz")  # no checkpoint provenance: a deliberate foreign buffer
     memento = train(Args(**TINY, exp_name="memento", init_checkpoint=f"{base_run['run_dir']}/latest.pt",
-                         memento_buffer=buffer, add_column=False))
+                         memento_buffer=buffer, add_column=False, allow_foreign_buffer=True))
+    assert load_checkpoint(Path(memento["run_dir"]) / "latest.pt")["lineage"]["foreign_buffer"] is True
     continued = train(Args(**TINY, exp_name="cont", init_checkpoint=f"{base_run['run_dir']}/latest.pt"))
     parent = load_checkpoint(Path(base_run["run_dir"]) / "latest.pt")["model"]["state_dict"]
     for summary, mode in ((memento, "memento"), (continued, "continued_base")):
@@ -122,24 +130,87 @@ def test_mismatched_checkpoint_and_buffer_are_refused_before_any_step(base_run):
     assert result.returncode != 0 and "env.env_id" in result.stderr.strip().splitlines()[-1]
 
 
-def test_resume_reproduces_the_next_update(tmp_path):
-    # games capped at 300 frames, so the resumed (3rd) update contains real resets that draw seeded no-ops
-    cfg = {**TINY, "max_episode_frames": 300}
-    del cfg["total_timesteps"]
-    full = train(Args(**cfg, total_timesteps=192, exp_name="full"))
-    records = [json.loads(line) for line in (Path(full["run_dir"]) / "metrics.jsonl").read_text().splitlines()]
-    assert any("charts/game_score" in r and r["global_step"] > 128 for r in records)
-    interrupted = train(Args(**cfg, total_timesteps=128, exp_name="interrupted"))
-    # raise the interrupted run's budget to 3 updates, as a user would after a crash, and resume it
-    latest = Path(interrupted["run_dir"]) / "latest.pt"
-    ckpt = torch.load(latest, weights_only=True)
-    ckpt["args"]["total_timesteps"] = 192
-    torch.save(ckpt, latest)
-    resumed = train(Args(resume=str(latest)))
-    assert resumed["run_dir"] == interrupted["run_dir"]
-    assert resumed["global_step"] == full["global_step"] == 192
-    for key in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/loss"):
-        assert resumed[key] == full[key], key
+def test_new_column_starts_from_alpha_init(base_run):
+    # Sec. 3.1 sweeps alpha in {1, 0.1, 0.01}: --alpha-init must reach the column added to a 0.01 parent
+    buffer = random_play_buffer("buffer.npz", made_from=f"{base_run['run_dir']}/latest.pt")
+    summary = train(Args(**{**TINY, "total_timesteps": 64}, exp_name="alpha1", alpha_init=1.0,
+                         init_checkpoint=f"{base_run['run_dir']}/latest.pt", memento_buffer=buffer))
+    ckpt = load_checkpoint(Path(summary["run_dir"]) / "latest.pt")
+    assert ckpt["model"]["architecture"]["column_alpha_inits"] == [0.01, 1.0]
+    update1 = [json.loads(line) for line in (Path(summary["run_dir"]) / "metrics.jsonl").read_text().splitlines()
+               if "losses/loss" in line][0]
+    alphas = [v for k, v in update1.items() if k.startswith("pnn/alpha/")]
+    assert alphas and all(abs(a - 1.0) < 0.01 for a in alphas), alphas  # after 4 Adam steps of lr 5e-5
+
+
+def test_buffer_must_come_from_the_checkpoints_last_column_or_its_lineage(base_run):
+    base = f"{base_run['run_dir']}/latest.pt"
+    other = Path("other.pt")
+    other.write_bytes(b"another checkpoint")
+    cases = [("foreign.npz", dict(made_from=other), "provenance.checkpoint_sha256"),
+             ("column2.npz", dict(made_from=base, column=2), "provenance.column"),
+             ("random.npz", {}, "provenance.checkpoint_sha256")]
+    for name, made, field in cases:
+        buffer = random_play_buffer(name, num_states=2, steps=5, **made)
+        with pytest.raises(SystemExit) as refused:
+            train(Args(**TINY, init_checkpoint=base, memento_buffer=buffer))
+        message = str(refused.value)
+        assert message.startswith("error: ") and "\n" not in message, message
+        assert name in message and base in message and field in message and "--allow-foreign-buffer" in message
+    assert not Path("runs").exists()  # refused before a run folder (or any step) was made
+    # a continued base run descends from `base`: base's buffer belongs to it (its column 1 plateaued there)
+    continued = train(Args(**{**TINY, "total_timesteps": 64}, exp_name="continued", init_checkpoint=base))
+    buffer = random_play_buffer("base.npz", num_states=2, steps=5, made_from=base)
+    summary = train(Args(**{**TINY, "total_timesteps": 64}, exp_name="from_continued", memento_buffer=buffer,
+                         init_checkpoint=f"{continued['run_dir']}/latest.pt", add_column=False))
+    assert load_checkpoint(Path(summary["run_dir"]) / "latest.pt")["lineage"]["foreign_buffer"] is False
+
+
+def read_records(run_dir):
+    return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_best_pt_and_plateau_wait_for_a_full_score_window():
+    # games capped at 200 frames (50 agent steps): each of the 2 envs finishes 2 to 3 games in 128 steps
+    cfg = {**TINY, "max_episode_frames": 200}
+    never_full = train(Args(**cfg, exp_name="never_full", score_window_episodes=1000))
+    run_dir = Path(never_full["run_dir"])
+    assert [r for r in read_records(run_dir) if "charts/game_score" in r]  # games did finish ...
+    assert not (run_dir / "best.pt").exists() and never_full["best_update"] is None  # ... but no best.pt
+    assert load_checkpoint(run_dir / "latest.pt")["train_state"]["score_history"] == []  # no plateau input
+    full = train(Args(**cfg, exp_name="full", score_window_episodes=2))
+    best = load_checkpoint(Path(full["run_dir"]) / "best.pt")
+    assert len(best["train_state"]["recent_scores"]) == 2
+
+
+def test_run_settings_reach_torch_wandb_and_the_env(monkeypatch, capsys):
+    import wandb
+    seen = {}
+    real_init = wandb.init
+    monkeypatch.setattr(wandb, "init", lambda **kw: seen.update(kw) or real_init(**kw))
+    threads = torch.get_num_threads()
+    used = []  # torch's thread count inside the update (GAE runs between the rollout and the SGD)
+    real_gae = ppo_pnn_memento.compute_gae
+    monkeypatch.setattr(ppo_pnn_memento, "compute_gae", lambda *a: used.append(torch.get_num_threads()) or real_gae(*a))
+    train(Args(**{**TINY, "total_timesteps": 64}, torch_threads=1, wandb_group="asterix", wandb_job_type="train_c1"))
+    assert set(used) == {1} and torch.get_num_threads() == threads  # set for the run, restored after it
+    assert seen["group"] == "asterix" and seen["job_type"] == "train_c1"
+    out = capsys.readouterr().out
+    assert "/100 ep, " in out and " ep done)" in out  # the window and the episodes done, not one number
+    assert "this session 64 agent steps" in out and "run total 64 of 64 agent steps" in out
+    # MinAtar's benchmark settings go to MinAtar ids only (Atari envs take no such arguments)
+    calls = []
+
+    def spy(env_id, *args, **kwargs):
+        calls.append(kwargs)
+        raise RuntimeError("stop after make_vector_env")
+    monkeypatch.setattr(ppo_pnn_memento, "make_vector_env", spy)
+    for env_id in ("MinAtar/Breakout-v1", GAME):
+        with pytest.raises(RuntimeError):
+            train(Args(env_id=env_id, wandb_mode="disabled", minatar_sticky_action_prob=0.0,
+                       minatar_difficulty_ramping=False))
+    assert calls[0]["sticky_action_prob"] == 0.0 and calls[0]["difficulty_ramping"] is False
+    assert "sticky_action_prob" not in calls[1] and "difficulty_ramping" not in calls[1]
 
 
 @pytest.fixture

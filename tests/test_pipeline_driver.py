@@ -1,0 +1,238 @@
+"""pipeline.py and report.py with real stage scripts on a real (MinAtar) game: K = 3 contexts with the Table 4.4
+baselines, interrupted by SIGINT in the middle of a training stage, rerun to completion, rerun once more (all
+skipped); the lineage of every checkpoint against pipeline.json; the report from those runs; --dry-run's commands."""
+
+import json
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from memento_env import MementoBuffer, sha256_file
+from pnn import load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+GAME = "MinAtar/Breakout-v1"
+# MinAtar Breakout games last ~10 agent steps, so a 4-episode score window fills within the first update
+TRAIN_ARGS = ("--num-envs 4 --num-steps 16 --num-minibatches 2 --update-epochs 1 --score-window-episodes 4 "
+              "--save-every-updates 1 --wandb-mode disabled")
+EVAL_ARGS = "--num-envs 2 --allow-large-epsilon --epsilon 0.5"
+
+
+def pipeline_argv(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, str(ROOT / "pipeline.py"), "--env-id", GAME, "--contexts", "3", "--base-seeds", "1", "2",
+            "--seeds", "1", "--baselines", "--base-timesteps", "256", "--context-timesteps", "256",
+            "--eval-episodes", "4", "--parallel", "2", "--out", str(out), f"--train-args={TRAIN_ARGS}",
+            f"--eval-args={EVAL_ARGS}", *extra]
+
+
+def read_record(out: Path) -> dict:
+    return json.loads((out / "pipeline.json").read_text())
+
+
+def updates_logged(metrics: Path) -> int:
+    if not metrics.is_file():
+        return 0
+    return sum('"losses/policy_loss"' in line for line in metrics.read_text().splitlines())
+
+
+def run_to_end(argv: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run(argv, capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def interrupted_then_finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipe") / "breakout_pipeline"
+    argv = pipeline_argv(out)
+    log = open(out.parent / "first.log", "w")
+    first = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, text=True)
+    target = out / "runs" / "c2_memento_pnn_s1" / "metrics.jsonl"
+    deadline = time.time() + 150
+    while updates_logged(target) < 1:  # a training stage of context 2 is in the middle of its run
+        assert first.poll() is None, (out.parent / "first.log").read_text()[-3000:]
+        assert time.time() < deadline, "context 2 never started"
+        time.sleep(0.05)
+    first.send_signal(signal.SIGINT)
+    first_rc = first.wait(timeout=120)
+    log.close()
+    after_first = read_record(out)
+    partial_report = run_to_end([sys.executable, str(ROOT / "report.py"), str(out), "--out", str(out / "partial")])
+    had_latest = {n for n in after_first["stages"] if (out / "runs" / n / "latest.pt").is_file()}
+    files_before = {p: (p.stat().st_mtime_ns, sha256_file(p)) for p in (out / "runs").glob("*/*.pt")
+                    if after_first["stages"][p.parent.name]["status"] == "done"}
+    second = run_to_end(argv)
+    after_second = read_record(out)
+    third = run_to_end([*argv, "--no-report"])
+    return {"out": out, "first_rc": first_rc, "first_log": (out.parent / "first.log").read_text(),
+            "after_first": after_first, "partial_report": partial_report, "files_before": files_before,
+            "had_latest": had_latest,
+            "second": second, "after_second": after_second, "third": third, "after_third": read_record(out)}
+
+
+def test_sigint_stops_the_pipeline_and_a_rerun_resumes_without_repeating_stages(interrupted_then_finished):
+    r = interrupted_then_finished
+    assert r["first_rc"] == 130, r["first_log"][-3000:]
+    first = r["after_first"]["stages"]
+    assert first["c1_base_s1"]["status"] == first["c1_base_s2"]["status"] == first["c1_eval"]["status"] == "done"
+    interrupted = [n for n, s in first.items() if s["status"] == "pending" and s["starts"] == 1]
+    assert "c2_memento_pnn_s1" in interrupted and all(s["status"] != "running" for s in first.values())
+    assert "c2_memento_pnn_s1" in r["had_latest"]  # written on the forwarded Ctrl-C
+
+    assert r["second"].returncode == 0, r["second"].stdout[-3000:] + r["second"].stderr[-2000:]
+    second = r["after_second"]["stages"]
+    assert len(second) == 2 + 1 + 2 * (3 + 1) and all(s["status"] == "done" for s in second.values())
+    for name, s in second.items():
+        if name in interrupted:
+            # a run stopped after its first update resumes; one stopped before it had any checkpoint restarts
+            again = "resume" if name in r["had_latest"] else "start"
+            assert s["starts"] == 2 and [a["action"] for a in s["attempts"]] == ["start", again], name
+            if again == "resume":
+                assert s["attempts"][1]["command"].endswith(f"--resume runs/{name}/latest.pt")
+        else:  # finished stages did not run twice, and their files are untouched
+            assert s["starts"] == 1, name
+    for path, (mtime, digest) in r["files_before"].items():
+        assert path.stat().st_mtime_ns == mtime and sha256_file(path) == digest, path
+    assert "skip: done, files match pipeline.json" in r["second"].stdout
+    assert (r["out"] / "table_4_4.md").is_file()  # the pipeline ran the report at the end
+
+    assert r["third"].returncode == 0, r["third"].stderr[-2000:]
+    assert r["third"].stdout.count("skip: done") == len(second)
+    assert {n: s["starts"] for n, s in r["after_third"]["stages"].items()} == {n: s["starts"] for n, s in second.items()}
+
+
+def test_every_checkpoint_and_buffer_lineage_agrees_with_pipeline_json(interrupted_then_finished):
+    out, record = interrupted_then_finished["out"], interrupted_then_finished["after_second"]
+    stages = record["stages"]
+    recorded = {p: sha for s in stages.values() for p, sha in s["outputs"].items()}
+    for name, s in stages.items():
+        for p, sha in s["outputs"].items():
+            assert sha256_file(out / p) == sha, p
+        argv = s["argv"]
+        flags = {argv[i]: argv[i + 1] for i in range(len(argv) - 1) if argv[i].startswith("--")}
+        if s["kind"] == "train":
+            for file in ("best.pt", "latest.pt"):
+                lineage = load_checkpoint(out / "runs" / name / file)["lineage"]
+                assert lineage["mode"] == {"base": "base", "base_final": "continued_base", "memento": "memento",
+                                           "memento_pnn": "memento_pnn"}[s["agent"]]
+                if s["agent"] == "base":
+                    assert lineage["parent_checkpoint"] is None
+                    continue
+                assert lineage["parent_checkpoint"] == flags["--init-checkpoint"]
+                assert lineage["parent_checkpoint_sha256"] == recorded[flags["--init-checkpoint"]]
+                assert lineage["parent_checkpoint_sha256"] == s["inputs"][flags["--init-checkpoint"]]
+                if s["agent"] == "base_final":
+                    assert lineage["memento_buffer"] is None
+                else:
+                    assert flags["--memento-buffer"] == f"buffers/c{s['context'] - 1}_buffer.npz"
+                    assert lineage["memento_buffer_sha256"] == recorded[flags["--memento-buffer"]]
+        else:
+            prov = MementoBuffer.load(out / flags["--output"]).metadata["provenance"]
+            assert prov["checkpoint_sha256"] == recorded[flags["--checkpoint"]]
+            if s["context"] >= 2:  # Sec. 4.2.2: column k evaluated from buffer k-1's states
+                assert prov["source_buffer_sha256"] == recorded[f"buffers/c{s['context'] - 1}_buffer.npz"]
+    # the compared agents of a context share one start checkpoint: the best seed's best.pt of the context before
+    for k in (2, 3):
+        starts = {stages[f"c{k}_{a}_s1"]["argv"][stages[f"c{k}_{a}_s1"]["argv"].index("--init-checkpoint") + 1]
+                  for a in ("memento_pnn", "memento", "base_final")}
+        chosen = record["selections"][f"c{k - 1}"]["chosen"]
+        assert starts == {f"runs/{chosen}/best.pt"}
+        scores = record["selections"][f"c{k - 1}"]["best_scores"]
+        assert scores[chosen] == max(scores.values())
+        assert scores[chosen] == load_checkpoint(out / "runs" / chosen / "best.pt")["train_state"]["best_score"]
+
+
+def test_report_writes_the_tables_and_figures(interrupted_then_finished):
+    out = interrupted_then_finished["out"]
+    partial = interrupted_then_finished["partial_report"]
+    assert partial.returncode == 0, partial.stderr[-2000:]
+    assert "missing or incomplete" in partial.stdout and "c2_memento_pnn_s1" in partial.stdout
+    assert (out / "partial" / "table_4_4.md").is_file()
+
+    result = run_to_end([sys.executable, str(ROOT / "report.py"), str(out), "--final-steps", "128"])
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "missing" not in result.stdout
+    table = json.loads((out / "table_4_4.json").read_text())
+    assert [row["context"] for row in table["rows"]] == [2, 3]
+    for row in table["rows"]:
+        assert all(row["agents"][a]["n"] == 1 for a in ("base_final", "memento", "memento_pnn")), row
+        assert row["checkpoint"]["score"] is not None and row["checkpoint"]["global_step"] > 0
+        assert set(row["improvements"]) >= {"memento_vs_base_final", "memento_pnn_vs_base_final",
+                                            "memento_pnn_vs_checkpoint"}
+    record = read_record(out)
+    assert table["rows"][0]["checkpoint"]["run"] == record["selections"]["c1"]["chosen"]
+    assert table["rows"][1]["checkpoint"]["run"] == record["selections"]["c2"]["chosen"]
+    md = (out / "table_4_4.md").read_text()
+    assert "| Breakout (MinAtar) | 2 |" in md and "Memento-PNN" in md
+    t45 = json.loads((out / "table_4_5.json").read_text())
+    assert [c["context"] for c in t45["rows"][0]["contexts"]] == [1, 2, 3]
+    for png in ("curves_MinAtar_Breakout-v1.png", "contexts_MinAtar_Breakout-v1.png"):
+        data = (out / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, png
+
+
+def parse_dry_run(stdout: str) -> dict[str, tuple[str, list[str]]]:
+    commands = {}
+    for line in stdout.splitlines():
+        if line.startswith("==> ["):
+            name = line[5:line.index("]")]
+            shell = line.split(": ", 1)[1]
+            cd, cmd = shell.split(" && ", 1)
+            commands[name] = (shlex.split(cd)[1], shlex.split(cmd))
+    return commands
+
+
+def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
+    out = tmp_path / "dry"
+    argv = [sys.executable, str(ROOT / "pipeline.py"), "--env-id", GAME, "--contexts", "3", "--base-seeds", "3", "4",
+            "--seeds", "1", "2", "--baselines", "--base-timesteps", "5000", "--context-timesteps", "7000",
+            "--eval-episodes", "9", "--out", str(out), "--train-args=--num-envs 8 --wandb-mode disabled",
+            "--eval-args=--num-envs 16", "--dry-run"]
+    result = run_to_end(argv)
+    assert result.returncode == 0, result.stderr
+    assert not out.exists()  # nothing written
+    commands = parse_dry_run(result.stdout)
+    assert len(commands) == 2 + 1 + 2 * (3 * 2 + 1)
+    assert {cwd for cwd, _ in commands.values()} == {str(out)}
+    assert "assume the first seed" in result.stdout
+
+    def flags(cmd):
+        return {cmd[i]: (cmd[i + 1] if i + 1 < len(cmd) and not cmd[i + 1].startswith("--") else True)
+                for i in range(len(cmd)) if cmd[i].startswith("--")}
+
+    for name, (_, cmd) in commands.items():
+        assert cmd[0] == sys.executable
+        f = flags(cmd)
+        if "_eval" in name:
+            assert cmd[1] == str(ROOT / "evaluate_memento_buffer.py") and cmd[-2:] == ["--num-envs", "16"]
+            k = int(name[1])
+            assert f["--output"] == f"buffers/c{k}_buffer.npz" and f["--num-episodes"] == "9"
+            chain = "runs/c1_base_s3/best.pt" if k == 1 else f"runs/c{k}_memento_pnn_s1/best.pt"
+            assert f["--checkpoint"] == chain  # dry run: the first seed stands in for the best one
+            assert f.get("--memento-buffer") == (None if k == 1 else f"buffers/c{k - 1}_buffer.npz")
+            continue
+        assert cmd[1] == str(ROOT / "ppo_pnn_memento.py")
+        assert cmd[-4:] == ["--num-envs", "8", "--wandb-mode", "disabled"]  # --train-args come last
+        assert f["--run-name"] == name and f["--env-id"] == GAME and f["--seed"] == name.rsplit("_s", 1)[1]
+        k, agent = int(name[1]), name[3:].rsplit("_s", 1)[0]
+        if agent == "base":
+            assert f["--total-timesteps"] == "5000" and f["--stop-on-plateau"] is True and "--init-checkpoint" not in f
+            continue
+        assert f["--total-timesteps"] == "7000" and "--stop-on-plateau" not in f
+        assert f["--init-checkpoint"] == ("runs/c1_base_s3/best.pt" if k == 2 else "runs/c2_memento_pnn_s1/best.pt")
+        assert f.get("--memento-buffer") == (None if agent == "base_final" else f"buffers/c{k - 1}_buffer.npz")
+        assert ("--no-add-column" in f) == (agent == "memento")
+
+
+def test_bad_input_is_one_line_error(tmp_path):
+    for extra, message in ((["--contexts", "0"], "--contexts 0"), (["--seeds", "1", "1"], "a seed appears twice"),
+                           (["--train-args=--num-envs '8"], "not shell syntax")):
+        result = run_to_end([sys.executable, str(ROOT / "pipeline.py"), "--out", str(tmp_path / "x"), "--dry-run",
+                             *extra])
+        assert result.returncode != 0 and "Traceback" not in result.stderr
+        assert result.stderr.strip().startswith("error:") and message in result.stderr, result.stderr
+    result = run_to_end([sys.executable, str(ROOT / "report.py"), str(tmp_path)])
+    assert result.returncode != 0 and result.stderr.strip().startswith("error:") and "Traceback" not in result.stderr

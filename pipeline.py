@@ -81,7 +81,8 @@ class Args:
     parallel: int = 1
     """run up to this many independent stages at once (the base seeds; the seeds and agents of a context)"""
     dry_run: bool = False
-    """print every stage's command (with its cwd) and run nothing"""
+    """print every stage's command (with its cwd) and run nothing; where a command depends on a best-seed choice
+    not made yet, it shows the path of that context's first seed (and says so)"""
     report: bool = True
     """run report.py on the pipeline folder once every stage is done"""
 

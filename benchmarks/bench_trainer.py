@@ -1,7 +1,11 @@
 """Trainer speed with the thesis config: SPS of columns 1, 2, 3 beside the bound made of rates measured here.
 
-    python benchmarks/bench_trainer.py                      # thesis config: 50 envs x 100 steps, 10 x 500, 10 epochs
+    python benchmarks/bench_trainer.py                      # thesis config: 50 envs x 100 steps, 10 x 500, 15 epochs
     python benchmarks/bench_trainer.py --rounds 5           # more rounds, tighter medians
+    python benchmarks/bench_trainer.py --update-epochs 10   # the config of the README's figures (see below)
+
+The epochs come from the trainer's Args: 15 since the trainer took the thesis's own run config (num_sgd_iter 15).
+The README's trainer figures before that change were measured with 10 epochs (RLlib's tuned Atari example).
 
 bound = 1 / (1/env_steps_per_s + update_epochs/fwd_bwd_samples_per_s + 1/inference_samples_per_s), where
 env_steps_per_s is the vector env with random actions, fwd_bwd_samples_per_s one column-1 PPO minibatch step
@@ -141,8 +145,9 @@ def run_columns(common: dict, parents: dict, tag: str, order=(1, 2, 3)) -> tuple
     runs just made); returns ({column: [seconds of each of its runs]}, {column: run dir})."""
     seconds, dirs = {}, {}
     for k, column in enumerate(order):
+        # the random-play buffer was not made from the parent checkpoint: the trainer refuses it unless allowed
         extra = {} if column == 1 else {"init_checkpoint": f"{(parents or dirs)[column - 1]}/latest.pt",
-                                        "memento_buffer": "buffer.npz"}
+                                        "memento_buffer": "buffer.npz", "allow_foreign_buffer": True}
         summary = train(TrainArgs(**common, exp_name=f"bench_{tag}_{k}_c{column}", **extra))
         dirs[column] = Path(summary["run_dir"])
         seconds.setdefault(column, []).append(update_seconds(dirs[column]))

@@ -29,6 +29,10 @@ import torch.nn.functional as F
 # Table 4.2: (filters, kernel, stride, ZeroPad2d (left, right, top, bottom)); the pads give 84->88 and 21->24
 # as in Appendix A.1, so the outputs are 21x21, 11x11 and 1x1.
 CONV_LAYERS = ((16, 8, 4, (2, 2, 2, 2)), (32, 4, 2, (1, 2, 1, 2)), (256, 11, 1, (0, 0, 0, 0)))
+# MinAtar's standard network (Young & Tian 2019): conv 16 3x3 stride 1, ReLU, fully connected 128, ReLU. The fully
+# connected layer is written as an 8x8 conv over the 8x8 map (the same 1024 -> 128 weights), so that it gets the
+# same eq. 3.1 adapter as Table 4.2's conv3 (V a 1x1 conv on the earlier columns' 16 channels).
+MINATAR_CONV_LAYERS = ((16, 3, 1, (0, 0, 0, 0)), (128, 8, 1, (0, 0, 0, 0)))
 CHECKPOINT_FORMAT_VERSION = 1
 
 
@@ -174,17 +178,21 @@ class PNN(nn.Module):
         obs_shape = tuple(int(d) for d in obs_shape)
         if len(obs_shape) not in (1, 3):
             raise ValueError(f"PNN: obs_shape must be (channels, height, width) or (features,), got {obs_shape}")
-        if num_columns < 1:
-            raise ValueError(f"PNN: num_columns must be >= 1, got {num_columns}")
+        if num_columns < 0:
+            raise ValueError(f"PNN: num_columns must be >= 0 (0: columns come from add_column), got {num_columns}")
+        minatar = len(obs_shape) == 3 and obs_shape[1:] == (10, 10)  # MinAtar's 10x10 grid, else Table 4.2
         self.arch = {
             "format_version": CHECKPOINT_FORMAT_VERSION,
             "kind": "conv" if len(obs_shape) == 3 else "mlp",
             "obs_shape": list(obs_shape),
             "num_actions": int(num_actions),
             "alpha_init": float(alpha_init),
-            "conv_layers": [[f, k, s, list(p)] for f, k, s, p in CONV_LAYERS],
+            "conv_layers": [[f, k, s, list(p)] for f, k, s, p in (MINATAR_CONV_LAYERS if minatar else CONV_LAYERS)],
             "mlp_hidden": [int(w) for w in mlp_hidden],
+            # uint8 inputs are scaled by this in the first layer: Atari frames 0..255 -> [0, 1]; MinAtar's 0/1 grid
+            "input_scale": 1.0 if minatar else 1.0 / 255.0,
         }
+        self.column_alpha_inits: list[float] = []  # the alpha each column's adapters started from (Sec. 3.1 sweep)
         self.columns = nn.ModuleList()
         for _ in range(num_columns):
             self.add_column(seed)
@@ -203,20 +211,23 @@ class PNN(nn.Module):
         return tuple(self.arch["obs_shape"])
 
     def architecture(self) -> dict:
-        return {**self.arch, "num_columns": self.num_columns}
+        return {**self.arch, "num_columns": self.num_columns, "column_alpha_inits": list(self.column_alpha_inits)}
 
-    def add_column(self, seed: int | None = None) -> None:
-        """Append a freshly initialised column with adapters from all earlier ones, and freeze the earlier ones."""
+    def add_column(self, seed: int | None = None, alpha_init: float | None = None) -> None:
+        """Append a freshly initialised column with adapters from all earlier ones, and freeze the earlier ones.
+        `alpha_init` starts the new column's adapter scalars (default: the model's alpha_init, Table 4.1)."""
         for column in self.columns:
             column.requires_grad_(False)
             column.eval()
         index = len(self.columns)
+        alpha = float(self.arch["alpha_init"] if alpha_init is None else alpha_init)
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
                 torch.manual_seed(seed + 1000 * index)  # reproducible from the seed, distinct per column
-            column = Column(self.arch, index)
+            column = Column({**self.arch, "alpha_init": alpha}, index)
         device = next(self.columns[0].parameters()).device if index else torch.device("cpu")
         self.columns.append(column.to(device))
+        self.column_alpha_inits.append(alpha)
 
     def train(self, mode: bool = True) -> "PNN":
         super().train(mode)
@@ -236,9 +247,9 @@ class PNN(nn.Module):
     def _preprocess(self, obs: torch.Tensor) -> tuple[torch.Tensor, float]:
         """The input as float, and the scale the first layer applies to it."""
         if obs.dtype == torch.uint8:
-            # Table 4.2 input: frames scaled to [0, 1] (by the first layer); channels-last, in which oneDNN's CPU
-            # convs run ~2x faster
-            return obs.contiguous(memory_format=torch.channels_last).float(), 1.0 / 255.0
+            # Table 4.2 input: frames scaled to [0, 1] (by the first layer; MinAtar's 0/1 grid is not scaled);
+            # channels-last, in which oneDNN's CPU convs run ~2x faster
+            return obs.contiguous(memory_format=torch.channels_last).float(), self.arch["input_scale"]
         return obs.float(), 1.0
 
     def _laterals(self, hiddens: list[list[torch.Tensor]]) -> list[torch.Tensor] | None:
@@ -279,6 +290,20 @@ class PNN(nn.Module):
         hiddens = self.columns[c].features(x, laterals, input_scale)
         return (*self.columns[c].heads(hiddens[-1], laterals[-1] if laterals else None), laterals)
 
+    def forward_all_columns(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """Every column's (logits, value) from one pass over the columns, for an agent that picks its acting column
+        per step (column_selector.py): logits (K, N, A), values (K, N), and each column's head input (N, F)."""
+        x, input_scale = self._preprocess(obs)
+        hiddens: list[list[torch.Tensor]] = []
+        logits, values = [], []
+        for c, column in enumerate(self.columns):
+            laterals = self._laterals(hiddens)
+            hiddens.append(column.features(x, laterals, input_scale))
+            lg, v = column.heads(hiddens[-1][-1], laterals[-1] if laterals else None)
+            logits.append(lg)
+            values.append(v)
+        return torch.stack(logits), torch.stack(values), [h[-1] for h in hiddens]
+
     # ----- checkpoints -----------------------------------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, checkpoint: str | Path | dict, expect: dict | None = None) -> "PNN":
@@ -291,8 +316,11 @@ class PNN(nn.Module):
             if (list(found) if isinstance(found, (list, tuple)) else found) != (
                     list(value) if isinstance(value, (list, tuple)) else value):
                 raise CheckpointError(f"{where}: architecture field '{field}' is {found}, expected {value}")
-        model = cls(arch["obs_shape"], arch["num_actions"], arch["num_columns"], arch["alpha_init"],
-                    tuple(arch["mlp_hidden"]))
+        model = cls(arch["obs_shape"], arch["num_actions"], 0, arch["alpha_init"], tuple(arch["mlp_hidden"]))
+        model.arch["conv_layers"] = arch["conv_layers"]  # as trained, whatever this version's default
+        model.arch["input_scale"] = float(arch.get("input_scale", 1.0 / 255.0))
+        for alpha in arch.get("column_alpha_inits") or [arch["alpha_init"]] * arch["num_columns"]:
+            model.add_column(alpha_init=alpha)
         try:
             model.load_state_dict(ckpt["model"]["state_dict"])
         except RuntimeError as e:
@@ -309,8 +337,13 @@ def save_checkpoint(path: str | Path, model: PNN, **extra) -> None:
                          "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}}, **extra}
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # open()'s permissions, as the buffers get (not mkstemp's 0600)
         with os.fdopen(fd, "wb") as f:
             torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -4,13 +4,23 @@ Everything that touches the emulator lives here, so a column trained in stage 1 
 sees in stages 2 and 3 (thesis Sec. 3.2.2, 4.1.2). This module must not import torch: its worker processes stay
 small (they import numpy, cv2, gymnasium and ale_py only).
 
-Atari ids (`*NoFrameskip-v4`) run in worker processes that each drive several `ale_py.ALEInterface`s and write
-observations straight into shared memory; the parent sends commands over pipes. Non-Atari ids with 1-D
-observations (CartPole-v1) get a plain in-process vector env with the same step/info contract.
+Two game backends behind one `make_vector_env` (the seam is that function and `env_info_for`):
+- Atari ids (`*NoFrameskip-v4`) run in worker processes that each drive several `ale_py.ALEInterface`s and write
+  observations straight into shared memory; the parent sends commands over pipes.
+- MinAtar ids (`MinAtar/<Game>-v1`, minimal action set; `-v0` all 6 actions; Young & Tian 2019) run in-process:
+  a 10x10 game steps ~10^5 times a second, so pipes would cost more than the game. States are cloned as JSON
+  (no pickle), RNGs included, so a restored state replays exactly.
+Non-Atari, non-MinAtar ids with 1-D observations (CartPole-v1) get a plain in-process vector env with the same
+step/info contract (no clone/restore).
+
+The frame cap (`max_episode_frames`) counts the frames since the episode's start state, a fresh game or a
+Memento state alike (gym's TimeLimit restarted at every reset() in the thesis's pipeline); the "frames" reported
+per episode stay the game's absolute frame number (what the next buffer stores).
 """
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import datetime
 import hashlib
@@ -39,6 +49,11 @@ FORMAT_VERSION = 1  # Memento buffer file format
 SCREEN_SIZE = 84  # WarpFrame
 FRAME_STACK = 4  # FrameStack
 _ATARI_SUFFIX = "NoFrameskip-v4"
+FRAME_CAP_COUNTS = "frames since the episode's start state"  # recorded in env_info, buffers and checkpoints
+# MinAtar games: gymnasium id name -> module name, observation channels (FACTS.md; minatar 1.0.15)
+MINATAR_GAMES = {"Asterix": ("asterix", 4), "Breakout": ("breakout", 4), "Freeway": ("freeway", 7),
+                 "Seaquest": ("seaquest", 10), "SpaceInvaders": ("space_invaders", 6)}
+MINATAR_GRID = 10
 _HERE = os.path.dirname(os.path.abspath(__file__))
 ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)  # no banner per emulator
 
@@ -100,6 +115,7 @@ def _new_ale(rom_path: str, ale_seed: int) -> ale_py.ALEInterface:
     ale = ale_py.ALEInterface()
     ale.setFloat("repeat_action_probability", 0.0)  # v4 semantics: no sticky actions
     ale.setInt("frame_skip", 1)  # we skip (and max-pool) ourselves
+    ale.setInt("max_num_frames_per_episode", 0)  # no cap inside the emulator (its counter is restored with a state)
     ale.setInt("random_seed", int(ale_seed) % (2**31 - 1))
     ale.loadROM(rom_path)  # the seed only takes effect at loadROM
     return ale
@@ -139,6 +155,35 @@ def atari_env_info(spec: AtariSpec, frame_skip: int = 4, noop_max: int = 30) -> 
             "fire_reset": bool(spec.fire_reset),
         },
     }
+
+
+def env_info_for(env_id: str, preprocessing: dict | None = None) -> dict:
+    """The env_info memento_env would build now for `env_id` with a checkpoint's `preprocessing` settings (the
+    game-defining fields only), and the make_vector_env keyword arguments that reproduce them."""
+    p = preprocessing or {}
+    if is_minatar_id(env_id):
+        kwargs = {"sticky_action_prob": float(p.get("sticky_action_prob", 0.1)),
+                  "difficulty_ramping": bool(p.get("difficulty_ramping", True))}
+        return minatar_env_info(minatar_spec(env_id), **kwargs), kwargs
+    kwargs = {"noop_max": int(p.get("noop_max", 30)), "frame_skip": int(p.get("frame_skip", 4))}
+    return atari_env_info(atari_spec(env_id), kwargs["frame_skip"], kwargs["noop_max"]), kwargs
+
+
+def observation_shape(env_id: str) -> tuple[int, ...]:
+    """One observation of a clonable game: Atari's frame stack or MinAtar's channel grid."""
+    if is_minatar_id(env_id):
+        return minatar_spec(env_id).obs_shape
+    return (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE)
+
+
+def load_buffer_for(memento_buffer, env_info: dict):
+    """None, or the Memento buffer (a path or a loaded MementoBuffer) checked against the env's game."""
+    if memento_buffer is None:
+        return None
+    if isinstance(memento_buffer, MementoBuffer):
+        check_same_game(env_info, memento_buffer.metadata, "memento buffer")
+        return memento_buffer
+    return MementoBuffer.load(memento_buffer, expect_env_info=env_info)
 
 
 def atomic_write(path: str | Path, write) -> None:
@@ -195,6 +240,7 @@ class _Config:
     noop_max: int
     episodic_life: bool
     max_episode_frames: int
+    fire_after_life_loss: bool  # full games: press FIRE for the agent after a lost life (as training's soft reset)
     seed: int
 
 
@@ -202,7 +248,7 @@ class _Game:
     """One emulator plus its episode bookkeeping (an episode = a whole game, all lives)."""
 
     __slots__ = ("ale", "actions", "noop_rng", "memento_rng", "lives", "episode_return", "start_game_score",
-                 "agent_step", "frame")
+                 "agent_step", "frame", "start_frame")
 
     def __init__(self, rom_path: str, seed: int, env_index: int):
         # per-env streams from (seed, env index): ALE seed, no-op counts, Memento start-state sampling
@@ -215,7 +261,8 @@ class _Game:
         self.episode_return = 0.0
         self.start_game_score = 0.0
         self.agent_step = 0
-        self.frame = 0
+        self.frame = 0  # the game's absolute frame number
+        self.start_frame = 0  # frame of the episode's start state: the frame cap counts from here
 
 
 class _Block:
@@ -286,7 +333,7 @@ class _Block:
         ale = g.ale
         for _ in range(10):  # a game that ends during its own reset is restarted (as SB3 does)
             ale.reset_game()
-            g.episode_return, g.start_game_score, g.agent_step, g.frame = 0.0, 0.0, 0, 0
+            g.episode_return, g.start_game_score, g.agent_step, g.frame, g.start_frame = 0.0, 0.0, 0, 0, 0
             ok = True
             noops = int(g.noop_rng.integers(1, self.cfg.noop_max + 1)) if self.cfg.noop_max > 0 else 0
             for _ in range(noops):
@@ -317,7 +364,7 @@ class _Block:
         g.start_game_score = float(m["game_scores"][k])  # score offset kept out of the rewards
         g.episode_return = 0.0
         g.agent_step = int(m["agent_steps"][k])
-        g.frame = int(m["frames"][k])
+        g.frame = g.start_frame = int(m["frames"][k])  # the episode's frame budget starts here
 
     def _real_reset(self, i: int, g: _Game) -> None:
         if self.memento is not None:
@@ -343,19 +390,24 @@ class _Block:
             rew[i] = r
             lives = g.ale.lives()
             game_over = g.ale.game_over()
-            truncated = (not game_over) and g.frame >= cfg.max_episode_frames  # frame cap over the whole game
+            # the frame cap counts from the episode's start state (a Memento episode gets the full budget)
+            truncated = (not game_over) and g.frame - g.start_frame >= cfg.max_episode_frames
             life_lost = 0 < lives < g.lives  # SB3 EpisodicLifeEnv
             g.lives = lives
             term[i] = game_over or (cfg.episodic_life and life_lost)
             trunc[i] = truncated
-            if not (game_over or truncated) and cfg.episodic_life and life_lost:
+            if not (game_over or truncated) and (cfg.episodic_life or cfg.fire_after_life_loss) and life_lost:
                 # EpisodicLife soft reset: the game continues (unlike gymnasium's AtariPreprocessing, whose
                 # terminal_on_life_loss makes the next reset() a full game reset); SB3/CleanRL step NOOP once,
-                # then FireReset. Rewards of these injected steps go to the raw stats only.
+                # then FireReset. Rewards of these injected steps go to the raw stats only (in training; in full
+                # games with fire_after_life_loss they count for this step, so that returns add up).
+                return_before = g.episode_return
                 r0, _ = self._skip(g, 0)
                 g.episode_return += r0
                 if not g.ale.game_over() and cfg.fire_reset:
                     self._fire(g)
+                if not cfg.episodic_life:
+                    rew[i] += g.episode_return - return_before
                 g.lives = g.ale.lives()
                 game_over = g.ale.game_over()
                 if not game_over:
@@ -366,6 +418,7 @@ class _Block:
                 ep_score[i] = g.start_game_score + g.episode_return
                 ep_l[i] = g.agent_step
                 ep_frames[i] = g.frame
+                sh["ep_episode_frames"][i] = g.frame - g.start_frame
                 self._real_reset(i, g)
             else:
                 ended[i] = False
@@ -382,6 +435,7 @@ class _Block:
                 "start_game_score": float(g.start_game_score),
                 "agent_step": int(g.agent_step),
                 "frame": int(g.frame),
+                "start_frame": int(g.start_frame),
                 # the per-env no-op and start-state streams, so a resumed run replays the same future resets
                 "rng_state": {"noop": g.noop_rng.bit_generator.state, "memento": g.memento_rng.bit_generator.state},
             })
@@ -397,6 +451,7 @@ class _Block:
             g.start_game_score = float(s["start_game_score"])
             g.agent_step = int(s["agent_step"])
             g.frame = int(s["frame"])
+            g.start_frame = int(s.get("start_frame", 0))  # checkpoints before the per-episode cap: 0
             if "rng_state" in s:
                 g.noop_rng.bit_generator.state = s["rng_state"]["noop"]
                 g.memento_rng.bit_generator.state = s["rng_state"]["memento"]
@@ -413,6 +468,7 @@ _SHARED_FIELDS = {  # name -> (dtype, per-env shape)
     "ep_score": (np.float64, ()),
     "ep_l": (np.int64, ()),
     "ep_frames": (np.int64, ()),
+    "ep_episode_frames": (np.int64, ()),
 }
 
 
@@ -507,7 +563,7 @@ class MementoAtariVectorEnv(VectorEnv):
 
     def __init__(self, env_id: str, num_envs: int, seed: int, *, memento_buffer=None, episodic_life: bool = True,
                  clip_rewards: bool = True, max_episode_frames: int = 108_000, noop_max: int = 30,
-                 frame_skip: int = 4, num_workers: int | None = None):
+                 frame_skip: int = 4, num_workers: int | None = None, fire_after_life_loss: bool = False):
         self._procs, self._conns, self._blocks = [], [], []
         self.closed = False
         if int(num_envs) < 1:
@@ -519,21 +575,17 @@ class MementoAtariVectorEnv(VectorEnv):
         self.env_id = env_id
         self.seed = int(seed)
         self.clip_rewards = bool(clip_rewards)
-        self.env_info = atari_env_info(self.spec_atari, frame_skip, noop_max)
+        self.env_info = {**atari_env_info(self.spec_atari, frame_skip, noop_max),
+                         "max_episode_frames": int(max_episode_frames), "frame_cap_counts": FRAME_CAP_COUNTS}
         self.single_observation_space = gym.spaces.Box(0, 255, (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE), np.uint8)
         self.single_action_space = gym.spaces.Discrete(self.spec_atari.num_actions)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.memento_buffer = None
-        if memento_buffer is not None:
-            buf = memento_buffer if isinstance(memento_buffer, MementoBuffer) else MementoBuffer.load(
-                memento_buffer, expect_env_info=self.env_info)
-            if isinstance(memento_buffer, MementoBuffer):
-                check_same_game(self.env_info, buf.metadata, "memento buffer")
-            self.memento_buffer = buf
+        self.memento_buffer = load_buffer_for(memento_buffer, self.env_info)
         cfg = _Config(rom_path=self.spec_atari.rom_path, fire_reset=self.spec_atari.fire_reset,
                       frame_skip=int(frame_skip), noop_max=int(noop_max), episodic_life=bool(episodic_life),
-                      max_episode_frames=int(max_episode_frames), seed=self.seed)
+                      max_episode_frames=int(max_episode_frames), seed=self.seed,
+                      fire_after_life_loss=bool(fire_after_life_loss))
         self._ctx = mp.get_context("spawn")
         self._shared = _alloc_shared(self._ctx, self.num_envs)
         self._sh = _views(self._shared)
@@ -657,7 +709,7 @@ class MementoAtariVectorEnv(VectorEnv):
         ended = sh["ended"]
         if ended.any():
             infos["episode"] = {"r": sh["ep_r"].copy(), "score": sh["ep_score"].copy(), "l": sh["ep_l"].copy(),
-                                "frames": sh["ep_frames"].copy()}
+                                "frames": sh["ep_frames"].copy(), "episode_frames": sh["ep_episode_frames"].copy()}
             infos["_episode"] = ended.copy()
         return sh["obs"].copy(), rewards, sh["terminated"].copy(), sh["truncated"].copy(), infos
 
@@ -722,6 +774,307 @@ class MementoAtariVectorEnv(VectorEnv):
 
 _STATE_KEYS = ("ale_state", "observation", "lives", "game_score", "episode_return", "start_game_score",
                "agent_step", "frame")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# MinAtar (Young & Tian 2019): the second game backend, in-process
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MinAtarSpec:
+    env_id: str
+    game: str  # minatar module name, e.g. "space_invaders"
+    channels: int
+    minimal_action_set: bool  # -v1: the game's minimal action set; -v0: all 6 actions (as minatar.gym)
+    action_meanings: tuple[str, ...]
+
+    @property
+    def num_actions(self) -> int:
+        return len(self.action_meanings)
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        return (self.channels, MINATAR_GRID, MINATAR_GRID)
+
+
+def is_minatar_id(env_id: str) -> bool:
+    return isinstance(env_id, str) and env_id.startswith("MinAtar/")
+
+
+def _minatar_environment():
+    import logging
+
+    logging.getLogger().setLevel(max(logging.getLogger().level, logging.ERROR))  # its rendering-import warning
+    from minatar.environment import Environment
+    return Environment
+
+
+def minatar_spec(env_id: str) -> MinAtarSpec:
+    match = re.fullmatch(r"MinAtar/(\w+)-v([01])", env_id) if is_minatar_id(env_id) else None
+    if match is None or match.group(1) not in MINATAR_GAMES:
+        raise EnvError(f"env id {env_id!r}: expected 'MinAtar/<Game>-v1' (or -v0) with <Game> one of "
+                       f"{', '.join(MINATAR_GAMES)}")
+    game, channels = MINATAR_GAMES[match.group(1)]
+    minimal = match.group(2) == "1"
+    names = ("NOOP", "LEFT", "UP", "RIGHT", "DOWN", "FIRE")  # minatar's action_map n, l, u, r, d, f
+    actions = _minatar_environment()(game).minimal_action_set() if minimal else list(range(6))
+    return MinAtarSpec(env_id=env_id, game=game, channels=channels, minimal_action_set=minimal,
+                       action_meanings=tuple(names[a] for a in actions))
+
+
+def minatar_env_info(spec: MinAtarSpec, sticky_action_prob: float = 0.1, difficulty_ramping: bool = True) -> dict:
+    """Json-able description, the same fields as atari_env_info; `preprocessing` holds MinAtar's settings."""
+    import minatar
+
+    return {
+        "env_id": spec.env_id,
+        "rom": None,
+        "ale_py_version": None,
+        "minatar_version": getattr(minatar, "__version__", _package_version("minatar")),
+        "num_actions": spec.num_actions,
+        "action_meanings": list(spec.action_meanings),
+        "preprocessing": {
+            "backend": "minatar",
+            "sticky_action_prob": float(sticky_action_prob),  # MinAtar's benchmark setting: 0.1
+            "difficulty_ramping": bool(difficulty_ramping),  # MinAtar's benchmark setting: on
+            "minimal_action_set": bool(spec.minimal_action_set),
+            "obs_shape": list(spec.obs_shape),  # the bool grid, channels first, as uint8 0/1
+        },
+    }
+
+
+def _package_version(name: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _encode(value):
+    """A MinAtar game field as JSON: every dict is a type tag, so plain lists and scalars stay themselves."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, (int, float)) and not isinstance(value, np.generic):
+        return value
+    if isinstance(value, np.generic):
+        return {"np": value.dtype.str, "v": value.item()}
+    if isinstance(value, np.ndarray):
+        return {"nd": value.dtype.str, "shape": list(value.shape),
+                "b64": base64.b64encode(np.ascontiguousarray(value).tobytes()).decode()}
+    if isinstance(value, list):
+        return [_encode(v) for v in value]
+    if isinstance(value, tuple):
+        return {"tuple": [_encode(v) for v in value]}
+    if isinstance(value, dict):
+        return {"dict": [[k, _encode(v)] for k, v in value.items()]}
+    if isinstance(value, np.random.RandomState):
+        name, key, pos, has_gauss, cached = value.get_state()
+        return {"rs": [name, _encode(key), int(pos), int(has_gauss), float(cached)]}
+    raise EnvError(f"MinAtar state: field of type {type(value).__name__} cannot be cloned")
+
+
+def _decode(value):
+    if isinstance(value, list):
+        return [_decode(v) for v in value]
+    if not isinstance(value, dict):
+        return value
+    if "np" in value:
+        return np.dtype(value["np"]).type(value["v"])
+    if "nd" in value:
+        return np.frombuffer(base64.b64decode(value["b64"]), np.dtype(value["nd"])).reshape(value["shape"]).copy()
+    if "tuple" in value:
+        return tuple(_decode(v) for v in value["tuple"])
+    if "dict" in value:
+        return {k: _decode(v) for k, v in value["dict"]}
+    if "rs" in value:
+        name, key, pos, has_gauss, cached = value["rs"]
+        rng = np.random.RandomState()
+        rng.set_state((name, _decode(key), pos, has_gauss, cached))
+        return rng
+    raise EnvError(f"MinAtar state: unknown tag {sorted(value)}")
+
+
+def minatar_clone(env) -> bytes:
+    """Everything a minatar.Environment's future depends on: the game object's fields, the sticky-action state
+    (last action) and the RandomState (shared by wrapper and game after seed(), kept shared on restore)."""
+    shared = env.env.random is env.random
+    game = {k: v for k, v in vars(env.env).items() if not (shared and k == "random")}
+    state = {"game": {k: _encode(v) for k, v in sorted(game.items())}, "last_action": int(env.last_action),
+             "random": _encode(env.random), "shared_random": bool(shared)}
+    return json.dumps(state, sort_keys=True, allow_nan=False).encode()
+
+
+def minatar_restore(env, data: bytes) -> None:
+    try:
+        state = json.loads(bytes(data).decode())
+        fields = {k: _decode(v) for k, v in state["game"].items()}
+        rng = _decode(state["random"])
+        last_action = int(state["last_action"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise EnvError(f"MinAtar state: not a state of this backend ({_one_line(e)})") from None
+    expected = set(vars(env.env)) - ({"random"} if state.get("shared_random") else set())
+    if set(fields) != expected:
+        missing = sorted(expected ^ set(fields))
+        raise EnvError(f"MinAtar state: field '{missing[0]}' does not belong to game {env.env_name!r}")
+    for k, v in fields.items():
+        setattr(env.env, k, v)
+    env.random, env.last_action = rng, last_action
+    if state.get("shared_random"):
+        env.env.random = rng
+
+
+class MinAtarVectorEnv(VectorEnv):
+    """N MinAtar games stepped in this process, with the same contract as MementoAtariVectorEnv: SAME_STEP
+    autoreset, episode stats {"r", "score", "l", "frames", "episode_frames"}, clone/restore, Memento resets.
+    One frame = one agent step (MinAtar has no frame skip); an episode is a whole game (no lives)."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, env_id: str, num_envs: int, seed: int, *, memento_buffer=None, clip_rewards: bool = True,
+                 max_episode_frames: int = 108_000, sticky_action_prob: float = 0.1,
+                 difficulty_ramping: bool = True):
+        self.closed = False
+        if int(num_envs) < 1:
+            raise EnvError(f"num_envs is {num_envs}, expected >= 1")
+        if not 0.0 <= float(sticky_action_prob) <= 1.0:
+            raise EnvError(f"sticky_action_prob is {sticky_action_prob}, expected a probability in [0, 1]")
+        self.spec_minatar = minatar_spec(env_id)
+        self.env_id, self.num_envs, self.seed = env_id, int(num_envs), int(seed)
+        self.clip_rewards, self.max_episode_frames = bool(clip_rewards), int(max_episode_frames)
+        self.sticky_action_prob, self.difficulty_ramping = float(sticky_action_prob), bool(difficulty_ramping)
+        self.env_info = {**minatar_env_info(self.spec_minatar, sticky_action_prob, difficulty_ramping),
+                         "max_episode_frames": self.max_episode_frames, "frame_cap_counts": FRAME_CAP_COUNTS}
+        shape = self.spec_minatar.obs_shape
+        self.single_observation_space = gym.spaces.Box(0, 1, shape, np.uint8)
+        self.single_action_space = gym.spaces.Discrete(self.spec_minatar.num_actions)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.memento_buffer = load_buffer_for(memento_buffer, self.env_info)
+        actions = _minatar_environment()(self.spec_minatar.game).minimal_action_set() \
+            if self.spec_minatar.minimal_action_set else list(range(6))
+        self._actions = np.asarray(actions, np.int64)
+        self._obs = np.zeros((self.num_envs, *shape), np.uint8)
+        n = self.num_envs
+        self._episode_return, self._start_game_score = np.zeros(n), np.zeros(n)
+        self._agent_step, self._frame, self._start_frame = (np.zeros(n, np.int64) for _ in range(3))
+        self._seed_games(self.seed)
+        self._stepped = False
+
+    def _seed_games(self, seed: int) -> None:
+        # per-env streams from (seed, env index): the game's RandomState (sticky actions and spawns share it, as
+        # after minatar's seed()) and the Memento start-state sampling
+        Environment = _minatar_environment()
+        self.games, self._memento_rngs = [], []
+        for i in range(self.num_envs):
+            ss_game, ss_mem = np.random.SeedSequence([int(seed), i]).spawn(2)
+            game = Environment(self.spec_minatar.game, sticky_action_prob=self.sticky_action_prob,
+                               difficulty_ramping=self.difficulty_ramping)
+            game.seed(int(ss_game.generate_state(1)[0]) % (2**31 - 1))
+            self.games.append(game)
+            self._memento_rngs.append(np.random.Generator(np.random.PCG64(ss_mem)))
+
+    def _write_obs(self, i: int) -> None:
+        self._obs[i] = self.games[i].state().transpose(2, 0, 1)  # (10, 10, C) bool -> (C, 10, 10) uint8
+
+    def _real_reset(self, i: int) -> None:
+        game = self.games[i]
+        self._episode_return[i] = 0.0
+        if self.memento_buffer is None:
+            game.reset()
+            self._start_game_score[i] = self._agent_step[i] = self._frame[i] = self._start_frame[i] = 0
+            self._write_obs(i)
+            return
+        buf = self.memento_buffer  # Memento reset (Sec. 3.2.2): a uniformly sampled buffer state
+        k = int(self._memento_rngs[i].integers(len(buf)))
+        minatar_restore(game, buf.ale_states[k])
+        self._obs[i] = buf.observations[k]
+        self._start_game_score[i] = buf.game_scores[k]  # score offset kept out of the rewards
+        self._agent_step[i] = buf.agent_steps[k]
+        self._frame[i] = self._start_frame[i] = buf.frames[k]  # the episode's frame budget starts here
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None and (int(seed) != self.seed or self._stepped):
+            self.seed = int(seed)
+            self._seed_games(self.seed)
+        for i in range(self.num_envs):
+            self._real_reset(i)
+        self._stepped = True
+        return self._obs.copy(), {}
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,):
+            raise EnvError(f"actions have shape {actions.shape}, expected ({self.num_envs},)")
+        n = self.num_envs
+        raw = np.zeros(n, np.float32)
+        terminated, truncated, ended = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
+        ep = {"r": np.zeros(n), "score": np.zeros(n), "l": np.zeros(n, np.int64), "frames": np.zeros(n, np.int64),
+              "episode_frames": np.zeros(n, np.int64)}
+        for i, game in enumerate(self.games):
+            reward, terminal = game.act(int(self._actions[int(actions[i])]))
+            self._write_obs(i)
+            raw[i] = reward
+            self._episode_return[i] += reward
+            self._agent_step[i] += 1
+            self._frame[i] += 1
+            terminated[i] = terminal
+            # the frame cap counts from the episode's start state, as for ALE
+            truncated[i] = (not terminal) and self._frame[i] - self._start_frame[i] >= self.max_episode_frames
+            if terminal or truncated[i]:
+                ended[i] = True
+                ep["r"][i] = self._episode_return[i]
+                ep["score"][i] = self._start_game_score[i] + self._episode_return[i]
+                ep["l"][i], ep["frames"][i] = self._agent_step[i], self._frame[i]
+                ep["episode_frames"][i] = self._frame[i] - self._start_frame[i]
+                self._real_reset(i)
+        self._stepped = True
+        infos: dict = {}
+        if ended.any():
+            infos["episode"], infos["_episode"] = ep, ended
+        return self._obs.copy(), (np.sign(raw) if self.clip_rewards else raw), terminated, truncated, infos
+
+    def clone_states(self, indices: list[int]) -> list[dict]:
+        """Full state of envs `indices` now, in the Atari backend's format ("ale_state" holds MinAtar's JSON)."""
+        out = []
+        for i in (int(i) for i in indices):
+            out.append({
+                "ale_state": minatar_clone(self.games[i]), "observation": self._obs[i].copy(), "lives": 0,
+                "game_score": float(self._start_game_score[i] + self._episode_return[i]),
+                "episode_return": float(self._episode_return[i]),
+                "start_game_score": float(self._start_game_score[i]), "agent_step": int(self._agent_step[i]),
+                "frame": int(self._frame[i]), "start_frame": int(self._start_frame[i]),
+                "rng_state": {"memento": self._memento_rngs[i].bit_generator.state}})
+        return out
+
+    def restore_states(self, indices: list[int], states: list[dict]) -> np.ndarray:
+        indices = [int(i) for i in indices]
+        if len(indices) != len(states):
+            raise EnvError(f"restore_states: {len(indices)} indices but {len(states)} states")
+        for i, s in zip(indices, states):
+            missing = [k for k in _STATE_KEYS if k not in s]
+            if missing:
+                raise EnvError(f"restore_states: state is missing field '{missing[0]}'")
+            if np.asarray(s["observation"]).shape != self.single_observation_space.shape:
+                raise EnvError(f"restore_states: field 'observation' has shape {np.asarray(s['observation']).shape}"
+                               f", expected {self.single_observation_space.shape}")
+            minatar_restore(self.games[i], s["ale_state"])
+            self._obs[i] = s["observation"]
+            self._episode_return[i], self._start_game_score[i] = s["episode_return"], s["start_game_score"]
+            self._agent_step[i], self._frame[i] = s["agent_step"], s["frame"]
+            self._start_frame[i] = s.get("start_frame", 0)
+            if "rng_state" in s:
+                self._memento_rngs[i].bit_generator.state = s["rng_state"]["memento"]
+        self._stepped = True
+        return self._obs[indices].copy()
+
+    def close_extras(self, **kwargs) -> None:
+        self.games = []
+
+    def __repr__(self) -> str:
+        return f"MinAtarVectorEnv({self.env_id}, num_envs={self.num_envs})"
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -807,22 +1160,34 @@ class GymVectorEnv(VectorEnv):
 
 def make_vector_env(env_id: str, num_envs: int, seed: int, *, memento_buffer: str | Path | None = None,
                     episodic_life: bool = True, clip_rewards: bool = True, max_episode_frames: int = 108_000,
-                    noop_max: int = 30, frame_skip: int = 4, num_workers: int | None = None) -> VectorEnv:
-    """Atari `*NoFrameskip-v4` -> deepmind-stack MementoAtariVectorEnv; 1-D-obs gymnasium ids -> GymVectorEnv.
+                    noop_max: int = 30, frame_skip: int = 4, num_workers: int | None = None,
+                    sticky_action_prob: float = 0.1, difficulty_ramping: bool = True,
+                    fire_after_life_loss: bool = False) -> VectorEnv:
+    """Atari `*NoFrameskip-v4` -> deepmind-stack MementoAtariVectorEnv; `MinAtar/<Game>-v1` -> MinAtarVectorEnv
+    (sticky_action_prob, difficulty_ramping: MinAtar's settings; episodic_life, noop_max, frame_skip, num_workers:
+    Atari's); 1-D-obs gymnasium ids -> GymVectorEnv.
 
-    SAME_STEP autoreset. infos["episode"] = {"r", "score", "l", "frames"} and infos["_episode"] appear only on
-    steps where some env's game ended (game over or frame cap), never on a mere life loss. In a Memento episode
-    "r" is the return since the restored start state, "score" = the start state's game score + "r", and "l" /
-    "frames" continue the stored game's counters (the frame cap counts the whole game). `memento_buffer` may also
-    be an already loaded MementoBuffer. num_workers: None = min(num_envs, cpu count); 0 = run in-process.
+    SAME_STEP autoreset. infos["episode"] = {"r", "score", "l", "frames", "episode_frames"} and infos["_episode"]
+    appear only on steps where some env's game ended (game over or frame cap), never on a mere life loss. In a
+    Memento episode "r" is the return since the restored start state, "score" = the start state's game score +
+    "r", "l" / "frames" continue the stored game's counters, and "episode_frames" counts the frames since the start
+    state (the frame cap counts those). `memento_buffer` may also be an already loaded MementoBuffer.
+    num_workers: None = min(num_envs, cpu count); 0 = run in-process. fire_after_life_loss (Atari, full games): the
+    NOOP + FIRE that training's EpisodicLife soft reset injects after a lost life, also without episodic_life.
     """
+    if is_minatar_id(env_id):
+        return MinAtarVectorEnv(env_id, num_envs, seed, memento_buffer=memento_buffer, clip_rewards=clip_rewards,
+                                max_episode_frames=max_episode_frames, sticky_action_prob=sticky_action_prob,
+                                difficulty_ramping=difficulty_ramping)
     if is_atari_id(env_id):
         return MementoAtariVectorEnv(env_id, num_envs, seed, memento_buffer=memento_buffer,
                                      episodic_life=episodic_life, clip_rewards=clip_rewards,
                                      max_episode_frames=max_episode_frames, noop_max=noop_max,
-                                     frame_skip=frame_skip, num_workers=num_workers)
+                                     frame_skip=frame_skip, num_workers=num_workers,
+                                     fire_after_life_loss=fire_after_life_loss)
     if memento_buffer is not None:
-        raise EnvError(f"env id {env_id!r}: a Memento buffer needs an Atari '<Game>{_ATARI_SUFFIX}' id")
+        raise EnvError(f"env id {env_id!r}: a Memento buffer needs an Atari '<Game>{_ATARI_SUFFIX}' or a "
+                       f"'MinAtar/<Game>-v1' id")
     # CartPole has no reward to clip (all +1); clip_rewards is honoured anyway for symmetry
     return GymVectorEnv(env_id, num_envs, seed, clip_rewards=clip_rewards)
 
@@ -833,7 +1198,7 @@ def make_vector_env(env_id: str, num_envs: int, seed: int, *, memento_buffer: st
 
 _ROW_FIELDS = {  # npz field -> (dtype, per-row shape or None for "any"), besides ale_states / metadata
     "ale_state_lengths": (np.int64, ()),
-    "observations": (np.uint8, (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE)),
+    "observations": (np.uint8, None),  # (4, 84, 84) for Atari, (C, 10, 10) for MinAtar: checked per game
     "max_returns": (np.float64, ()),
     "game_scores": (np.float64, ()),
     "start_game_scores": (np.float64, ()),
@@ -848,8 +1213,8 @@ _META_TYPES = {"format_version": int, "env_id": str, "rom": (str, type(None)), "
 
 @dataclass
 class MementoBuffer:
-    ale_states: list[bytes]
-    observations: np.ndarray  # uint8 (M, 4, 84, 84)
+    ale_states: list[bytes]  # emulator states: ALE's serialization, or a MinAtar game's JSON (memento_env clones)
+    observations: np.ndarray  # uint8 (M, 4, 84, 84) Atari frame stacks, or (M, C, 10, 10) MinAtar grids
     max_returns: np.ndarray  # float64 (M,) max raw return of the state's episode (eq. 3.3)
     game_scores: np.ndarray  # float64 (M,) game score at the state
     start_game_scores: np.ndarray  # float64 (M,) game score at the start state of the state's episode
@@ -923,7 +1288,7 @@ class MementoBuffer:
         except TypeError as e:
             raise BufferError(f"{path}: field 'metadata' is not JSON-serialisable ({_one_line(e)})") from None
         _check_arrays(arrays, str(path))
-        _parse_metadata(arrays["metadata"], str(path))
+        _check_observations(arrays["observations"], _parse_metadata(arrays["metadata"], str(path)), str(path))
         # through a file object: np.savez would append ".npz" to a bare name
         atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
@@ -955,6 +1320,7 @@ class MementoBuffer:
                     raise BufferError(f"{p}: field '{name}' is unreadable ({_one_line(e)})") from None
         _check_arrays(arrays, p)
         meta = _parse_metadata(arrays["metadata"], p)
+        _check_observations(arrays["observations"], meta, p)
         if meta["format_version"] != FORMAT_VERSION:
             raise BufferError(f"{p}: field 'metadata.format_version' is {meta['format_version']!r}, "
                               f"expected {FORMAT_VERSION}")
@@ -989,6 +1355,8 @@ def _check_arrays(arrays: dict, where: str) -> None:
         raise BufferError(f"{where}: field 'ale_states' is empty, expected at least one state")
     for name, (dtype, shape) in _ROW_FIELDS.items():
         a = arrays[name]
+        if shape is None:  # per-game row shape, checked once the metadata names the game
+            shape = a.shape[1:] if a.ndim >= 2 else (None,)
         if a.dtype != dtype or a.shape != (m, *shape):
             raise BufferError(f"{where}: field '{name}' has dtype {a.dtype} shape {a.shape}, expected "
                               f"{np.dtype(dtype).name} shape {(m, *shape)}")
@@ -999,6 +1367,19 @@ def _check_arrays(arrays: dict, where: str) -> None:
     if md.shape != () or md.dtype.kind != "U":
         raise BufferError(f"{where}: field 'metadata' has dtype {md.dtype} shape {md.shape}, expected a 0-d "
                           f"unicode JSON string")
+
+
+def _check_observations(observations: np.ndarray, meta: dict, where: str) -> None:
+    env_id = meta.get("env_id")
+    if not (is_atari_id(env_id) or is_minatar_id(env_id)):
+        return
+    try:
+        expected = observation_shape(env_id)
+    except EnvError as e:
+        raise BufferError(f"{where}: field 'metadata.env_id': {e}") from None
+    if tuple(observations.shape[1:]) != tuple(expected):
+        raise BufferError(f"{where}: field 'observations' has rows of shape {tuple(observations.shape[1:])}, "
+                          f"expected {tuple(expected)} for {env_id}")
 
 
 def _parse_metadata(md: np.ndarray, where: str) -> dict:
@@ -1027,6 +1408,8 @@ def check_restore_fidelity(env_id: str, states: list[dict], num_steps: int = 200
     """Restore a sample of `states` into two emulators with different histories, play the same random actions
     in both for `num_steps` agent steps and compare rewards, game-over flags and screens at every agent step.
     Raises RestoreFidelityError naming the game on the first divergence."""
+    if is_minatar_id(env_id):
+        return _check_minatar_fidelity(env_id, states, num_steps, seed, max_states)
     spec = atari_spec(env_id)
     if not states:
         return
@@ -1063,8 +1446,46 @@ def check_restore_fidelity(env_id: str, states: list[dict], num_steps: int = 200
             b.act(acts[int(rng.integers(len(acts)))])
 
 
+def _check_minatar_fidelity(env_id: str, states: list[dict], num_steps: int, seed: int, max_states: int) -> None:
+    """MinAtar's version of the check: two games with different histories (and RNG streams) restore each state,
+    show its stored observation, and replay the same random actions identically (sticky-action draws included)."""
+    spec = minatar_spec(env_id)
+    if not states:
+        return
+    Environment = _minatar_environment()
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(states), size=min(max_states, len(states)), replace=False)
+    a, b = Environment(spec.game), Environment(spec.game)
+    a.seed(seed)
+    b.seed(seed + 1)
+    for _ in range(97):  # b gets a different history than the fresh a
+        b.act(int(rng.integers(6)))
+    actions = a.minimal_action_set() if spec.minimal_action_set else list(range(6))
+    for k in pick:
+        s = states[int(k)]
+        try:
+            minatar_restore(a, s["ale_state"])
+            minatar_restore(b, s["ale_state"])
+        except EnvError as e:
+            raise RestoreFidelityError(f"{env_id}: state {int(k)} cannot be restored ({e})") from None
+        if not np.array_equal(a.state().transpose(2, 0, 1), np.asarray(s["observation"])):
+            raise RestoreFidelityError(f"{env_id}: restored state {int(k)} does not show its stored observation")
+        for t in range(num_steps):
+            act = actions[int(rng.integers(len(actions)))]
+            ra, ta = a.act(act)
+            rb, tb = b.act(act)
+            if ra != rb or ta != tb or not np.array_equal(a.state(), b.state()):
+                raise RestoreFidelityError(f"{env_id}: restored state {int(k)} diverges between two games after "
+                                           f"{t + 1} steps; refusing its states")
+            if ta:
+                break
+        for _ in range(int(rng.integers(1, 50))):  # keep the two histories different for the next state
+            b.act(int(rng.integers(6)))
+
+
 __all__ = [
     "AtariSpec", "MementoAtariVectorEnv", "BufferError", "BufferIncompatibleError", "EnvError", "GymVectorEnv",
     "IncompatibleError", "MementoBuffer", "RestoreFidelityError", "WorkerError", "atari_env_info", "atari_spec",
-    "check_restore_fidelity", "check_same_game", "is_atari_id", "make_vector_env", "rom_name",
+    "check_restore_fidelity", "check_same_game", "env_info_for", "is_atari_id", "is_minatar_id", "make_vector_env",
+    "MinAtarSpec", "MinAtarVectorEnv", "minatar_spec", "observation_shape", "rom_name", "FRAME_CAP_COUNTS",
 ]

@@ -357,3 +357,31 @@ def test_restore_fidelity_check(breakout_buffer):
     with pytest.raises(me.RestoreFidelityError) as e:
         me.check_restore_fidelity("QbertNoFrameskip-v4", states)
     assert "qbert" in str(e.value).lower() and "\n" not in str(e.value)
+
+
+def test_memento_episodes_get_the_full_frame_budget_from_their_start_state(tmp_path):
+    """Issue 12.1: a state at or past the cap must not end its Memento episode after one step (Pong: a random
+    agent's game lasts far longer than the 200-frame cap used here)."""
+    pong = "PongNoFrameskip-v4"
+    late, env_info = _play_and_clone(pong, 120, 60)  # states at frames ~250 and ~490, both past a 200-frame cap
+    assert len(late) == 2 and all(s["frame"] > 200 for s in late)
+    path = tmp_path / "late.npz"
+    me.MementoBuffer.from_states(late, [0.0] * len(late), env_info, {"source": "test"}).save(path)
+    envs = me.make_vector_env(pong, 2, seed=0, memento_buffer=path, max_episode_frames=200, num_workers=0)
+    try:
+        assert envs.env_info["max_episode_frames"] == 200
+        assert envs.env_info["frame_cap_counts"] == me.FRAME_CAP_COUNTS
+        envs.reset()
+        ended = []
+        for _ in range(120):
+            _, _, term, trunc, info = envs.step(np.zeros(2, np.int64))
+            for i in np.flatnonzero(info.get("_episode", np.zeros(2, bool))):
+                ended.append((bool(trunc[i]), int(info["episode"]["episode_frames"][i]),
+                              int(info["episode"]["frames"][i]), int(info["episode"]["l"][i])))
+        assert len(ended) >= 2
+        starts = {int(s["frame"]) for s in late}
+        for truncated, episode_frames, frames, _ in ended:
+            assert truncated and episode_frames == 200  # 50 agent steps of 4 frames from the start state
+            assert frames - episode_frames in starts  # "frames" stays the game's absolute frame number
+    finally:
+        envs.close()

@@ -9,8 +9,11 @@ Memento buffer that the next column trains from (thesis Sec. 3.2.2 and 3.3.1, eq
     python evaluate_memento_buffer.py --merge shard0.npz shard1.npz shard2.npz shard3.npz --output buffer.npz
 
 What is recorded. Episodes are full games (no EpisodicLife termination, raw unclipped rewards); one ends at game
-over or at the frame cap. For episode i with running return R_i(t) since its start state (eq. 3.2), the saved
-Memento state is the earliest state with R_i(t) = R_i,max (eq. 3.3). States are cloned only when R_i(t) rises
+over or at the frame cap (counted from the episode's start state). For episode i with running return R_i(t) since
+its start state (eq. 3.2), the saved Memento state is the earliest state with R_i(t) = R_i,max (eq. 3.3). The
+stored state is the one *after* the step whose reward reached the maximum (with that step's frame stack, and a
+game score that includes its reward), as the Memento paper's runner keeps it; a literal reading of eq. 3.3 could
+also mean the state before that step. States are cloned only when R_i(t) rises
 strictly above the episode's maximum so far (one `clone_states` call per step for all rising envs). R_i(0) is the
 start state's own return (0 unless the reset's no-ops scored), so an episode that never rises keeps its start
 state ("max at step 0": a state that carries no progress; the summary counts them). The state after an episode's
@@ -38,6 +41,11 @@ to `<output stem>.partial.npz` (+ `.partial.summary.json`) with `partial: true` 
 restore-fidelity check; it never writes the --output path itself, so a pipeline that waits for the output never
 picks up an incomplete buffer. It exits with code 130. `--merge` refuses partial files.
 
+Which buffer a column starts from (Sec. 3.3.1, 4.2.2). Column 1 plays from fresh game starts; column k >= 2 plays
+from states of the buffer it was trained on (the one its checkpoint's lineage names), given as --memento-buffer.
+Evaluating column k >= 2 from fresh game starts needs --from-reset; a buffer other than the one in the lineage
+needs --allow-foreign-buffer (both recorded in the provenance).
+
 Outputs. The buffer in memento_env's format (atomic write; provenance: checkpoint path + sha256, column, policy,
 seed, episodes, shard, source buffer path + sha256, created_at, and per-episode statistics) and
 `<output stem>.summary.json` (score mean/median/min/max/std, R_max percentiles, truncated episodes, episodes with
@@ -59,13 +67,15 @@ import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 import torch
 import tyro
 
+import column_selector
 import memento_env
+import videos
 from memento_env import (MementoBuffer, atomic_write, check_restore_fidelity, check_same_game, make_vector_env,
                          sha256_file)
 from pnn import PNN, load_checkpoint
@@ -108,7 +118,29 @@ class Args:
     max_episode_frames: int = 108_000
     """frame cap per episode in emulator frames (108,000 = 30 min of play); the episode is truncated there"""
     memento_buffer: str | None = None
-    """earlier Memento buffer (.npz): every episode starts from a uniformly sampled state of it (column >= 2)"""
+    """earlier Memento buffer (.npz): every episode starts from a uniformly sampled state of it (column >= 2: the
+    buffer the column was trained on, Sec. 4.2.2)"""
+    from_reset: bool = False
+    """evaluate a column >= 2 from fresh game starts instead of its training buffer's states (not Sec. 3.3.1)"""
+    allow_foreign_buffer: bool = False
+    """accept a --memento-buffer that is not the one the checkpoint's lineage says the column was trained on"""
+    policy: Literal["column", "score", "learned"] = "column"
+    """which column acts: `column` one column (--column) throughout; `score` and `learned` play whole games from
+    the real start with a K-column agent, choosing the acting column per step (column_selector.py, Sec. 5.2)"""
+    switch_quantile: float = 0.5
+    """--policy score: context k ends at this quantile of buffer k's states' game scores"""
+    context_buffers: tuple[str, ...] = ()
+    """--policy score: buffers 1..K-1 (default: the paths in the checkpoint's lineage, checked by sha256)"""
+    selector: str | None = None
+    """--policy learned: the probe file written by column_selector.py for this checkpoint"""
+    switch_patience: int = 10
+    """--policy learned: steps the probe must name another column in a row before it acts (hysteresis)"""
+    fire_after_life_loss: bool = False
+    """Atari: press FIRE for the agent after a lost life, as training's EpisodicLife reset does. Off as in the thesis
+    (App. B: a greedy agent that never learned FIRE idles to the frame cap; epsilon escapes it); saves compute"""
+    capture_video: int = 0
+    """write mp4s of the first N episodes (by episode index) to <output folder>/videos/, with the acting column
+    and the game score drawn on each frame"""
     output: str | None = None
     """where to write the Memento buffer (.npz); the summary goes to <stem>.summary.json beside it"""
     device: str = "auto"
@@ -218,6 +250,9 @@ class EpisodeResult:
     agent_steps: int  # agent steps played in this episode
     frames: int  # emulator frames played in this episode
     truncated: bool  # ended by the frame cap, not by game over
+    idle_agent_steps: int  # agent steps since the episode's last nonzero reward (a game idling to the frame cap)
+    column_steps: list[int] | None = None  # agent steps each column acted (whole-game policies score / learned)
+    switches: list[dict] | None = None  # {"agent_step", "frame", "column"} at each change of the acting column
     actions: list[int] | None = None  # the trajectory (only with record_trajectories=True; for tests)
     rewards: list[float] | None = None
 
@@ -253,7 +288,8 @@ class Progress:
         self.interval_s = (1.0 if self.tty else 30.0) if interval_s is None else float(interval_s)
         self.start = self.last = time.perf_counter()
 
-    def update(self, done: int, score_sum: float, agent_steps: int, force: bool = False) -> None:
+    def update(self, done: int, score_sum: float, agent_steps: int, force: bool = False,
+               column_steps: np.ndarray | None = None) -> None:
         now = time.perf_counter()
         if not self.enabled or (not force and now - self.last < self.interval_s):
             return
@@ -261,8 +297,11 @@ class Progress:
         elapsed = max(now - self.start, 1e-9)
         mean = f"{score_sum / done:.1f}" if done else "-"
         eta = "?" if not done else str(datetime.timedelta(seconds=round(elapsed * (self.total - done) / done)))
+        shares = ""
+        if column_steps is not None and column_steps.sum() > 0:  # whole-game play: which columns acted so far
+            shares = " | columns " + "/".join(f"{x:.2f}" for x in column_steps / column_steps.sum())
         line = (f"episodes {done}/{self.total} | mean score {mean} | {agent_steps / elapsed:,.0f} agent steps/s | "
-                f"ETA {eta}")
+                f"ETA {eta}{shares}")
         print(("\r" + line + " " * 4) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr,
               flush=True)
 
@@ -274,8 +313,18 @@ class Progress:
 class EnvGroup:
     """One vector env and the per-slot bookkeeping of the episodes running on it (eqs. 3.2-3.3)."""
 
-    def __init__(self, envs, seed: int, record_trajectories: bool):
+    def __init__(self, envs, seed: int, record_trajectories: bool, selector=None, num_columns: int = 1,
+                 frame_skip: int = 4, video_episodes: int = 0, video_dir: Path | None = None):
         n = self.n = envs.num_envs
+        self.video_episodes, self.video_dir = video_episodes, video_dir  # episodes e < video_episodes are filmed
+        self.frames: list[list[np.ndarray]] = [[] for _ in range(n)]
+        self.selector = selector  # None: one fixed column (the model's forward of that column alone)
+        self.frame_skip = frame_skip
+        self.acting = np.zeros(n, np.int64)  # the column (0-based) that chose each slot's last action
+        self.column_steps = np.zeros((n, num_columns), np.int64)
+        self.switches: list[list[dict]] = [[] for _ in range(n)]
+        self.start_score = np.zeros(n)
+        self.start_frame = np.zeros(n, np.int64)
         self.envs, self.seed, self.record = envs, seed, record_trajectories
         self.obs: np.ndarray | None = None
         self.actions = np.zeros(n, np.int64)
@@ -284,6 +333,7 @@ class EnvGroup:
         self.max_ret = np.zeros(n)  # eq. 3.2: max of R over the episode so far
         self.max_step = np.zeros(n, np.int64)  # agent step of the first state reaching max_ret (eq. 3.3)
         self.steps = np.zeros(n, np.int64)
+        self.last_reward_step = np.zeros(n, np.int64)  # agent step of the last nonzero reward (idle time)
         self.u_explore = np.zeros((n, UNIFORM_BLOCK))  # per-episode uniforms: exploration coin
         self.u_action = np.zeros((n, UNIFORM_BLOCK))  # per-episode uniforms: random action / Categorical draw
         self.u_next = np.zeros(n, np.int64)
@@ -314,18 +364,39 @@ class EnvGroup:
             # R_max starts at the start state: an episode that never rises keeps it ("max at step 0")
             self.episode[k], self.start[k], self.memento[k] = e, s, s
             self.ret[k] = self.max_ret[k] = float(s["episode_return"])
-            self.max_step[k] = self.steps[k] = 0
+            self.max_step[k] = self.steps[k] = self.last_reward_step[k] = 0
             self.rngs[k] = episode_rng(self.seed, e)
             self._refill(k)
+            self.start_score[k], self.start_frame[k] = float(s["start_game_score"]), int(s["frame"])
+            self.column_steps[k] = 0
+            self.switches[k] = []
+            self.frames[k] = []
             self.traj_actions[k], self.traj_rewards[k] = [], []
             states.append(s)
         self.obs[slots] = self.envs.restore_states(slots, states)
+        if self.selector is not None:
+            self.selector.begin(slots)
+            self.acting[slots] = 0
 
     def choose(self, model: PNN, column: int, device: torch.device, epsilon: float, sample: bool) -> None:
+        active = self.active
         with torch.inference_mode():
             # every slot, idle ones included: a fixed batch size keeps the logits bit-reproducible
-            logits, _ = model(torch.from_numpy(self.obs).to(device), column)
-        active = self.active
+            if self.selector is None:
+                logits, _ = model(torch.from_numpy(self.obs).to(device), column)
+            else:  # whole-game play: every column's logits, the selector picks the acting one per slot
+                all_logits, _, features = model.forward_all_columns(torch.from_numpy(self.obs).to(device))
+                acting = self.selector.choose(torch.cat(features, 1), self.start_score + self.ret, active)
+                for k in np.flatnonzero(active & (acting != self.acting)):
+                    self.switches[k].append({"agent_step": int(self.steps[k]), "column": int(acting[k]) + 1,
+                                             "frame": int(self.start_frame[k] + self.steps[k] * self.frame_skip)})
+                self.acting = acting.copy()
+                self.column_steps[np.flatnonzero(active), acting[active]] += 1
+                logits = all_logits[torch.from_numpy(acting), torch.arange(self.n)]
+        for k in np.flatnonzero(active & (self.episode < self.video_episodes)):  # what the acting column sees
+            acting_column = column % model.num_columns if self.selector is None else int(self.acting[k])
+            self.frames[k].append(videos.annotate(videos.render_observation(self.obs[k]), acting_column + 1,
+                                                  float(self.start_score[k] + self.ret[k])))
         for k in np.flatnonzero(active & (self.u_next >= UNIFORM_BLOCK)):
             self._refill(int(k))
         ar, at = np.arange(self.n), np.minimum(self.u_next, UNIFORM_BLOCK - 1)
@@ -339,6 +410,7 @@ class EnvGroup:
         active = self.active
         self.steps[active] += 1
         self.ret[active] += rewards[active]
+        self.last_reward_step[active & (rewards != 0)] = self.steps[active & (rewards != 0)]
         if self.record:
             for k in np.flatnonzero(active):
                 self.traj_actions[k].append(int(self.actions[k]))
@@ -364,8 +436,15 @@ class EnvGroup:
                 start_game_score=float(start["start_game_score"]), agent_steps=int(self.steps[k]),
                 frames=int(ep["frames"][k]) - int(start["frame"]),
                 truncated=bool(truncated[k] and not terminated[k]),
+                idle_agent_steps=int(self.steps[k] - self.last_reward_step[k]),
+                column_steps=self.column_steps[k].tolist() if self.selector is not None else None,
+                switches=list(self.switches[k]) if self.selector is not None else None,
                 actions=self.traj_actions[k] if self.record else None,
                 rewards=self.traj_rewards[k] if self.record else None))
+            if self.frames[k]:
+                self.video_dir.mkdir(parents=True, exist_ok=True)
+                videos.write_mp4(self.video_dir / f"episode_{int(self.episode[k]):04d}.mp4", self.frames[k])
+                self.frames[k] = []
             self.episode[k], self.start[k], self.memento[k], self.rngs[k] = -1, None, None, None
         if finished:
             self.begin(np.flatnonzero(ended).tolist(), queue, start_states)
@@ -374,8 +453,9 @@ class EnvGroup:
 
 def run_episodes(envs, model: PNN, column: int, episodes: list[int], start_states: StartStates, *, seed: int,
                  epsilon: float, sample: bool, device: torch.device, record_trajectories: bool = False,
-                 progress: Progress | None = None,
-                 should_stop: Callable[[], bool] | None = None) -> tuple[list[EpisodeResult], LoopStats]:
+                 progress: Progress | None = None, should_stop: Callable[[], bool] | None = None,
+                 make_selector: Callable[[int], object] | None = None, frame_skip: int = 4,
+                 video_episodes: int = 0, video_dir: Path | None = None) -> tuple[list[EpisodeResult], LoopStats]:
     """Play `episodes` (global indices, increasing) with column `column` (0-based) on one vector env or a list of
     them (env groups) and return one EpisodeResult per finished episode, sorted by episode index.
 
@@ -384,7 +464,10 @@ def run_episodes(envs, model: PNN, column: int, episodes: list[int], start_state
     forward pass of one group overlaps the emulation of the others. Which slot an episode lands on varies with
     timing; its trajectory does not (see the module docstring). Ctrl-C (or should_stop()) ends the loop early
     with the episodes finished so far and stats.interrupted = True."""
-    groups = [EnvGroup(e, seed, record_trajectories) for e in (envs if isinstance(envs, (list, tuple)) else [envs])]
+    envs = envs if isinstance(envs, (list, tuple)) else [envs]
+    # make_selector(num_slots): a column selector per group (whole-game play), None: `column` acts throughout
+    groups = [EnvGroup(e, seed, record_trajectories, make_selector(e.num_envs) if make_selector else None,
+                       model.num_columns, frame_skip, video_episodes, video_dir) for e in envs]
     queue = list(episodes)[::-1]  # pop() gives the next episode in increasing order
     results: list[EpisodeResult] = []
     stats = LoopStats()
@@ -392,6 +475,7 @@ def run_episodes(envs, model: PNN, column: int, episodes: list[int], start_state
     t0 = time.perf_counter()
     pool = ThreadPoolExecutor(max_workers=len(groups), thread_name_prefix="env-step") if len(groups) > 1 else None
     pending: dict = {}  # future -> group
+    column_totals = np.zeros(model.num_columns, np.int64) if make_selector is not None else None
 
     def submit(g: EnvGroup) -> None:
         g.choose(model, column, device, epsilon, sample)
@@ -418,12 +502,14 @@ def run_episodes(envs, model: PNN, column: int, episodes: list[int], start_state
                 stats.agent_steps += stepped
                 results.extend(finished)
                 score_sum += sum(r.score for r in finished)
+                if make_selector is not None:  # finished episodes' steps per acting column, for the progress line
+                    column_totals = column_totals + sum((np.asarray(r.column_steps) for r in finished), 0)
                 if should_stop is not None and should_stop():
                     raise KeyboardInterrupt
                 if g.active.any():  # a group with only idle slots stops stepping
                     submit(g)
             if progress is not None:
-                progress.update(len(results), score_sum, stats.agent_steps)
+                progress.update(len(results), score_sum, stats.agent_steps, column_steps=column_totals)
     except KeyboardInterrupt:
         stats.interrupted = True
     except memento_env.WorkerError:
@@ -436,7 +522,7 @@ def run_episodes(envs, model: PNN, column: int, episodes: list[int], start_state
             pool.shutdown(wait=True, cancel_futures=True)  # steps in flight finish before the envs are closed
     stats.wall_s = time.perf_counter() - t0
     if progress is not None:
-        progress.update(len(results), score_sum, stats.agent_steps, force=True)
+        progress.update(len(results), score_sum, stats.agent_steps, force=True, column_steps=column_totals)
         progress.finish()
     results.sort(key=lambda r: r.episode)
     return results, stats
@@ -449,7 +535,10 @@ def episode_table(results: list[EpisodeResult]) -> dict:
             "return": [r.episode_return for r in results], "max_return": [r.max_return for r in results],
             "max_agent_step": [r.max_agent_step for r in results], "agent_steps": [r.agent_steps for r in results],
             "frames": [r.frames for r in results], "truncated": [r.truncated for r in results],
-            "start_game_score": [r.start_game_score for r in results]}
+            "start_game_score": [r.start_game_score for r in results],
+            "idle_agent_steps": [r.idle_agent_steps for r in results],
+            **({"column_steps": [r.column_steps for r in results], "switches": [r.switches for r in results]}
+               if results and results[0].column_steps is not None else {})}
 
 
 def _stats(values) -> dict:
@@ -458,12 +547,33 @@ def _stats(values) -> dict:
             "std": float(v.std())}
 
 
+SUMMARY_KEYS = {  # every key of <stem>.summary.json (README "The evaluator" lists the same)
+    "buffer": "absolute path of the buffer this summary belongs to",
+    "checkpoint": "absolute path of the evaluated checkpoint",
+    "env_id, column, policy, epsilon, seed, partial, num_shards, shard_index": "the run's settings",
+    "episodes": "episodes played = states in the buffer",
+    "score": "game score at the episode's end = start state's score + return (mean/median/min/max/std)",
+    "return": "raw return since the episode's start state (equals score for episodes from game starts)",
+    "max_return": "R_max of eq. 3.2 (max over the states the game can continue from), with percentiles",
+    "start_game_score": "game score of the episodes' start states (0 from game starts)",
+    "agent_steps": "agent steps per episode, and their total",
+    "episodes_truncated": "episodes ended by the frame cap (counted from their start state), not by game over",
+    "truncated_idle_agent_steps": "of those, agent steps since their last nonzero reward (an agent idling to the cap)",
+    "max_frames": "the frame cap per episode",
+    "episodes_max_at_step_0": "episodes that never rose above their start (their start state is kept)",
+    "column_policy, column_share, episodes_reaching_column, per_episode": "--policy score|learned only: which "
+    "selector, each column's share of the steps, games in which each column acted, per-episode score/switches",
+}
+
+
 def make_summary(provenance: dict, buffer_path: str | Path) -> dict:
     table = provenance["episodes"]
     max_returns = np.asarray(table["max_return"], np.float64)
     percentiles = (0, 5, 25, 50, 75, 95, 100)
+    truncated = np.asarray(table["truncated"], bool)
+    idle = np.asarray(table.get("idle_agent_steps", [0] * len(truncated)), np.float64)[truncated]
     return {
-        "buffer": str(buffer_path), "env_id": provenance["env_id"], "checkpoint": provenance["checkpoint"],
+        "buffer": str(Path(buffer_path).resolve()), "env_id": provenance["env_id"], "checkpoint": provenance["checkpoint"],
         "column": provenance["column"], "policy": provenance["policy"], "epsilon": provenance["epsilon"],
         "seed": provenance["seed"], "partial": provenance["partial"], "num_shards": provenance["num_shards"],
         "shard_index": provenance["shard_index"], "episodes": len(table["index"]),
@@ -472,22 +582,48 @@ def make_summary(provenance: dict, buffer_path: str | Path) -> dict:
                        **{f"p{p}": float(np.percentile(max_returns, p)) for p in percentiles}},
         "start_game_score": _stats(table["start_game_score"]),
         "agent_steps": {**_stats(table["agent_steps"]), "total": int(np.sum(table["agent_steps"]))},
-        "episodes_truncated": int(np.sum(table["truncated"])),
+        "episodes_truncated": int(np.sum(truncated)),
+        "truncated_idle_agent_steps": _stats(idle) if len(idle) else None,
         "max_frames": provenance["max_episode_frames"],
         "episodes_max_at_step_0": int(np.sum(np.asarray(table["max_agent_step"]) == 0)),
+        **whole_game_summary(provenance, table),
+    }
+
+
+def whole_game_summary(provenance: dict, table: dict) -> dict:
+    """--policy score / learned: per episode the score, the switches and each column's share of the steps."""
+    if "column_steps" not in table:
+        return {}
+    steps = np.asarray(table["column_steps"], np.float64)
+    shares = steps / np.maximum(steps.sum(1, keepdims=True), 1)
+    reached = [int(np.sum(steps[:, k] > 0)) for k in range(steps.shape[1])]
+    return {
+        "column_policy": provenance.get("column_policy"),
+        "column_share": {"mean": shares.mean(0).tolist(), "of_all_steps": (steps.sum(0) / steps.sum()).tolist()},
+        "episodes_reaching_column": reached,
+        "per_episode": [{"episode": e, "score": sc, "column_share": sh.tolist(), "switches": sw}
+                        for e, sc, sh, sw in zip(table["index"], table["score"], shares, table["switches"])],
     }
 
 
 def format_summary(summary: dict) -> str:
     s, m = summary["score"], summary["max_return"]
+    whole_game = ""
+    if "column_share" in summary:
+        whole_game = (f" with the {summary['column_policy']} selector; column shares "
+                      + "/".join(f"{x:.2f}" for x in summary["column_share"]["of_all_steps"])
+                      + f", games reaching each column {summary['episodes_reaching_column']}")
     return "\n".join([
-        f"{summary['env_id']} column {summary['column']} ({summary['policy']}"
+        f"{summary['env_id']} {'columns 1-' if whole_game else 'column '}{summary['column']}{whole_game} ({summary['policy']}"
         f"{'' if summary['policy'] == 'sample' else ' ' + str(summary['epsilon'])}), "
         f"{summary['episodes']} episodes{' (PARTIAL)' if summary['partial'] else ''}",
         f"  game score: mean {s['mean']:.1f}  median {s['median']:.1f}  min {s['min']:.1f}  max {s['max']:.1f}  "
         f"std {s['std']:.1f}",
         f"  R_max: p5 {m['p5']:.1f}  p25 {m['p25']:.1f}  p50 {m['p50']:.1f}  p75 {m['p75']:.1f}  p95 {m['p95']:.1f}",
-        f"  truncated at {summary['max_frames']:,} frames: {summary['episodes_truncated']}   "
+        f"  truncated at {summary['max_frames']:,} frames: {summary['episodes_truncated']}"
+        + (f" (idle for a median {summary['truncated_idle_agent_steps']['median']:,.0f} agent steps since their last "
+           f"reward{'; --fire-after-life-loss saves that compute' if summary['episodes_truncated'] else ''})"
+           if summary.get("truncated_idle_agent_steps") else "") + "   "
         f"max at step 0 (start state kept): {summary['episodes_max_at_step_0']}",
     ])
 
@@ -521,6 +657,7 @@ class Setup:
     device: torch.device
     episodes: list[int]
     provenance: dict = field(default_factory=dict)
+    make_selector: Callable[[int], object] | None = None  # whole-game policies: num_slots -> a column selector
 
 
 def prepare(args: Args) -> Setup:
@@ -557,7 +694,9 @@ def prepare(args: Args) -> Setup:
         raise EvaluatorError(f"{ckpt_path}: field 'env' is missing or not an env_info dict, expected the training "
                              f"env's env_info (env_id, num_actions, preprocessing)")
     env_id = env_info["env_id"]
-    spec = memento_env.atari_spec(env_id)  # EnvError unless an ale-py Atari id (states are cloned/restored)
+    if not (memento_env.is_atari_id(env_id) or memento_env.is_minatar_id(env_id)):
+        raise EvaluatorError(f"{ckpt_path}: field 'env.env_id' is {env_id!r}, expected an Atari '<Game>NoFrameskip-v4' "
+                             f"or a 'MinAtar/<Game>-v1' id (only their states can be cloned)")
     arch = ckpt["model"]["architecture"]
     num_columns = int(arch.get("num_columns", 0))
     column = num_columns if args.column is None else args.column
@@ -565,14 +704,23 @@ def prepare(args: Args) -> Setup:
         raise EvaluatorError(f"{ckpt_path}: --column {column} does not exist, expected 1..{num_columns} (the "
                              f"checkpoint has {num_columns} column(s))")
     model = PNN.from_checkpoint(ckpt, expect={"num_actions": env_info.get("num_actions")})
-    preprocessing = env_info.get("preprocessing") or {}
+    # the env this checkpoint was trained on, as memento_env would build it now (its backend's settings)
+    current_env_info, backend_kwargs = memento_env.env_info_for(env_id, env_info.get("preprocessing"))
+    check_same_game(env_info, current_env_info, f"{ckpt_path} (field 'env')")
     env_kwargs = {"episodic_life": False, "clip_rewards": False,  # full games, raw scores (Sec. 3.3.1)
-                  "max_episode_frames": args.max_episode_frames,
-                  "noop_max": int(preprocessing.get("noop_max", 30)),
-                  "frame_skip": int(preprocessing.get("frame_skip", 4))}
-    # the env this checkpoint was trained on, as memento_env would build it now
-    check_same_game(env_info, memento_env.atari_env_info(spec, env_kwargs["frame_skip"], env_kwargs["noop_max"]),
-                    f"{ckpt_path} (field 'env')")
+                  "max_episode_frames": args.max_episode_frames, **backend_kwargs}
+    if args.fire_after_life_loss:
+        if not memento_env.is_atari_id(env_id):
+            raise EvaluatorError(f"--fire-after-life-loss: {env_id} has no lives to lose, expected an Atari game")
+        env_kwargs["fire_after_life_loss"] = True
+    trained_on = trained_buffer_sha256(ckpt, column, num_columns)
+    make_selector, selection = None, {"column_policy": args.policy}
+    if args.policy != "column":  # whole games from the real start; the selector picks the acting column
+        make_selector, selection = whole_game_selector(args, ckpt_path, ckpt, num_columns)
+        trained_on = None
+    elif column >= 2 and args.memento_buffer is None and not args.from_reset:
+        raise EvaluatorError(f"{ckpt_path}: column {column} was trained from Memento states; pass the buffer it was "
+                             f"trained on as --memento-buffer (Sec. 4.2.2), or --from-reset to play it from game starts")
 
     source = {"source_buffer": None, "source_buffer_sha256": None}
     if args.memento_buffer is not None:
@@ -581,6 +729,11 @@ def prepare(args: Args) -> Setup:
         MementoBuffer.load(args.memento_buffer, expect_env_info=env_info)  # other game -> one-line error
         source = {"source_buffer": str(Path(args.memento_buffer).resolve()),
                   "source_buffer_sha256": sha256_file(args.memento_buffer)}
+        if source["source_buffer_sha256"] != trained_on and not args.allow_foreign_buffer:
+            expected = (f"the buffer with sha256 {trained_on[:12]}... that its lineage names" if trained_on else
+                        "no buffer: its lineage names none (column 1 plays from game starts)")
+            raise EvaluatorError(f"--memento-buffer {args.memento_buffer}: column {column} of {ckpt_path} was not "
+                                 f"trained on it, expected {expected}; --allow-foreign-buffer overrides")
 
     episodes = shard_episodes(args.num_episodes, args.num_shards, args.shard_index)
     provenance = {
@@ -589,12 +742,56 @@ def prepare(args: Args) -> Setup:
         "policy": "sample" if args.sample else "epsilon-greedy", "epsilon": None if args.sample else args.epsilon,
         "seed": args.seed, "num_episodes": args.num_episodes, "max_episode_frames": args.max_episode_frames,
         "num_shards": args.num_shards, "shard_index": args.shard_index, **source,
+        "frame_cap_counts": memento_env.FRAME_CAP_COUNTS, "fire_after_life_loss": bool(args.fire_after_life_loss), "from_reset": bool(column >= 2 and args.memento_buffer is None),
+        "foreign_buffer": bool(args.memento_buffer is not None and source["source_buffer_sha256"] != trained_on),
         "num_envs": args.num_envs, "env_groups": len(group_sizes(args.num_envs, args.env_groups)),
-        "device": str(device), "partial": False,
+        "device": str(device), "partial": False, **selection,
     }
     return Setup(args=args, ckpt_path=ckpt_path, output=output, env_id=env_id, env_info=env_info,
                  env_kwargs=env_kwargs, model=model, column=column, device=device, episodes=episodes,
-                 provenance=provenance)
+                 provenance=provenance, make_selector=make_selector)
+
+
+def whole_game_selector(args: Args, ckpt_path: Path, ckpt: dict, num_columns: int) -> tuple[Callable, dict]:
+    """The `score` or `learned` selector for a K-column checkpoint, and what the provenance records of it."""
+    if num_columns < 2:
+        raise EvaluatorError(f"{ckpt_path}: --policy {args.policy} needs a checkpoint with >= 2 columns, it has 1")
+    if args.memento_buffer is not None:
+        raise EvaluatorError(f"--policy {args.policy} plays whole games from the real start; drop --memento-buffer")
+    if args.column is not None:
+        raise EvaluatorError(f"--policy {args.policy} chooses the column itself; drop --column")
+    if args.policy == "score":
+        if not 0.0 <= args.switch_quantile <= 1.0:
+            raise EvaluatorError(f"--switch-quantile is {args.switch_quantile}, expected a value in [0, 1]")
+        buffers = column_selector.resolve_context_buffers(ckpt_path, ckpt, list(args.context_buffers))
+        bounds = column_selector.score_boundaries(buffers, args.switch_quantile)
+        return (lambda n: column_selector.ScoreSelector(bounds, n)), {
+            "column_policy": "score", "switch_quantile": args.switch_quantile, "switch_scores": bounds,
+            "context_buffers": [{"path": str(Path(b).resolve()), "sha256": sha256_file(b)} for b in buffers]}
+    if not args.selector:
+        raise EvaluatorError("--policy learned needs --selector, a probe file written by column_selector.py")
+    probe = column_selector.load_probe(args.selector, sha256_file(ckpt_path))
+    if int(probe["num_columns"]) != num_columns:
+        raise EvaluatorError(f"{args.selector}: field 'num_columns' is {probe['num_columns']}, expected {num_columns}")
+    return (lambda n: column_selector.LearnedSelector(probe, args.switch_patience, n)), {
+        "column_policy": "learned", "selector": str(Path(args.selector).resolve()),
+        "selector_sha256": sha256_file(args.selector), "switch_patience": args.switch_patience,
+        "selector_held_out_accuracy": probe["provenance"]["held_out_balanced_accuracy"]}
+
+
+def trained_buffer_sha256(ckpt: dict, column: int, num_columns: int) -> str | None:
+    """sha256 of the Memento buffer that column `column` (1-based) trained on, from the checkpoint's lineage: the
+    newest memento_pnn stage added the last column, the one before it the column before, and so on. None if the
+    lineage names no buffer for that column (column 1, or a checkpoint without lineage)."""
+    stages, lineage = [], ckpt.get("lineage")
+    while isinstance(lineage, dict):
+        stages.append(lineage)
+        lineage = lineage.get("parent_lineage")
+    if column == num_columns and stages and stages[0].get("mode") in ("memento", "memento_pnn"):
+        return stages[0].get("memento_buffer_sha256")  # the last column's latest training stage
+    added = [s for s in stages if s.get("mode") == "memento_pnn"]  # newest first: columns K, K-1, ...
+    index = num_columns - column
+    return added[index].get("memento_buffer_sha256") if 0 <= index < len(added) else None
 
 
 def group_sizes(num_envs: int, env_groups: int) -> list[int]:
@@ -636,7 +833,9 @@ def evaluate(setup: Setup, record_trajectories: bool = False, progress: bool = T
                             epsilon=setup.args.epsilon, sample=setup.args.sample, device=setup.device,
                             record_trajectories=record_trajectories,
                             progress=Progress(len(setup.episodes), progress, setup.args.progress_interval_s),
-                            should_stop=should_stop)
+                            should_stop=should_stop, make_selector=setup.make_selector,
+                            frame_skip=setup.env_kwargs.get("frame_skip", 1),
+                            video_episodes=setup.args.capture_video, video_dir=setup.output.parent / "videos")
     finally:
         starts.close()
         for envs in groups:
@@ -652,7 +851,7 @@ def finish(setup: Setup, results: list[EpisodeResult], stats: LoopStats) -> tupl
     states = [r.memento_state for r in results]
     # refuse states that do not replay identically in another emulator (message names the game)
     check_restore_fidelity(setup.env_id, states, seed=setup.args.seed, max_states=setup.args.fidelity_states,
-                           frame_skip=setup.env_kwargs["frame_skip"])
+                           frame_skip=setup.env_kwargs.get("frame_skip", 4))
     created_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     provenance = {**setup.provenance, "partial": partial, "created_at": created_at,
                   "wall_s": round(stats.wall_s, 3), "agent_steps_per_s": round(stats.agent_steps / max(stats.wall_s,

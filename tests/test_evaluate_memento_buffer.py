@@ -31,10 +31,13 @@ def env_info(game: str) -> dict:
         envs.close()
 
 
-def write_checkpoint(path: Path, game: str, columns: int = 1) -> Path:
+def write_checkpoint(path: Path, game: str, columns: int = 1, trained_on: Path | None = None) -> Path:
+    """A checkpoint as the trainer writes it; `trained_on`: the buffer its last column trained on (lineage)."""
     info = env_info(game)
-    save_checkpoint(path, PNN((4, 84, 84), info["num_actions"], num_columns=columns, seed=0), env=info,
-                    column=columns)
+    lineage = {"mode": "memento_pnn", "memento_buffer_sha256": ev.sha256_file(trained_on),
+               "parent_lineage": {"mode": "base"}} if trained_on else {"mode": "base"}
+    save_checkpoint(path, PNN(info["preprocessing"].get("obs_shape", (4, 84, 84)), info["num_actions"],
+                              num_columns=columns, seed=0), env=info, column=columns, lineage=lineage)
     return path
 
 
@@ -189,7 +192,7 @@ def test_epsilon_zero_is_deterministic_cli_and_in_process(work, breakout_ckpt):
 def test_column_2_starts_every_episode_in_a_state_of_the_first_buffer(work, random_run):
     _, (buffer1_path, _) = random_run
     buffer1 = MementoBuffer.load(buffer1_path)
-    ckpt2 = write_checkpoint(work / "asterix_col2.pt", ASTERIX, columns=2)
+    ckpt2 = write_checkpoint(work / "asterix_col2.pt", ASTERIX, columns=2, trained_on=buffer1_path)
     results, (path, summary) = run_eval(work / "asterix_col2.npz", ckpt2, record=True, num_episodes=4,
                                         memento_buffer=str(buffer1_path), seed=11)
     for r in results:
@@ -205,6 +208,27 @@ def test_column_2_starts_every_episode_in_a_state_of_the_first_buffer(work, rand
     prov = buffer2.metadata["provenance"]
     assert prov["column"] == 2 and prov["source_buffer_sha256"] == ev.sha256_file(buffer1_path)
     assert summary["start_game_score"]["min"] >= float(buffer1.game_scores.min())
+
+
+def test_column_2_needs_the_buffer_its_lineage_names_or_an_explicit_override(work, random_run, asterix_ckpt):
+    _, (buffer1_path, _) = random_run
+    ckpt2 = write_checkpoint(work / "asterix_col2_lineage.pt", ASTERIX, columns=2, trained_on=buffer1_path)
+    other = work / "other_buffer.npz"
+    run_eval(other, asterix_ckpt, num_episodes=2, epsilon=1.0, allow_large_epsilon=True, seed=5)  # not in lineage
+    base = ["--checkpoint", str(ckpt2), "--num-episodes", "2", "--output", str(work / "refused.npz")]
+    for needle, argv in {"--from-reset to play it from game starts": base,  # Sec. 3.3.1: no fresh starts
+                         "was not trained on it": [*base, "--memento-buffer", str(other)]}.items():
+        with pytest.raises(SystemExit) as e:
+            ev.main(argv)
+        assert str(e.value.code).startswith("error: ") and needle in str(e.value.code), e.value.code
+    assert not (work / "refused.npz").exists()
+    # the overrides are accepted and recorded
+    _, (_, _) = run_eval(work / "from_reset.npz", ckpt2, num_episodes=2, from_reset=True)
+    assert MementoBuffer.load(work / "from_reset.npz").metadata["provenance"]["from_reset"] is True
+    _, (_, _) = run_eval(work / "foreign.npz", ckpt2, num_episodes=2, memento_buffer=str(other),
+                         allow_foreign_buffer=True)
+    prov = MementoBuffer.load(work / "foreign.npz").metadata["provenance"]
+    assert prov["foreign_buffer"] is True and prov["from_reset"] is False
 
 
 # ----- sharding -------------------------------------------------------------------------------------------------

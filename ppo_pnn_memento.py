@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import collections
 import ctypes
+import hashlib
 import json
 import math
+import os
 import random
 import signal
 import sys
@@ -28,7 +30,7 @@ import numpy as np
 import torch
 import tyro
 
-from memento_env import MementoBuffer, atomic_write, check_same_game, make_vector_env, sha256_file
+from memento_env import MementoBuffer, atomic_write, check_same_game, is_atari_id, make_vector_env, sha256_file
 from pnn import PNN, load_checkpoint, save_checkpoint
 
 
@@ -284,15 +286,19 @@ def drop_records_after(path: Path, global_step: int) -> int:
 # ----- run bookkeeping ----------------------------------------------------------------------------------------------
 class StopFlag:
     """First Ctrl-C (or SIGTERM, e.g. SLURM preemption) stops after the current update and writes latest.pt;
-    a second one aborts at once, and latest.pt stays the last one written at the end of an update."""
+    a second one aborts at once, and latest.pt stays the last one written at the end of an update. Under torchrun a
+    second SIGTERM does not abort: SLURM signals the workers and torchrun forwards the same signal to them."""
 
-    def __init__(self):
+    def __init__(self, repeated_sigterm_aborts: bool = True):
         self.requested = False
+        self.repeated_sigterm_aborts = repeated_sigterm_aborts
         self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def _handle(self, signum, frame):
-        if self.requested:
+        if self.requested and (signum == signal.SIGINT or self.repeated_sigterm_aborts):
             raise KeyboardInterrupt
+        if self.requested:
+            return
         self.requested = True
         print("\nstop requested: finishing this update and writing latest.pt (Ctrl-C again to abort)",
               file=sys.stderr, flush=True)
@@ -302,20 +308,29 @@ class StopFlag:
             signal.signal(s, handler)
 
 
-class MetricsLog:
-    """metrics.jsonl for scripts and tests, and the same records in wandb (x axis: global_step)."""
+def stop_agreed(stop: StopFlag, ranks: Ranks) -> bool:
+    """Whether to stop before the next update, the same on every rank (a signal may reach one rank first)."""
+    stop.requested = any_rank(ranks, stop.requested)
+    return stop.requested
 
-    def __init__(self, path: Path, wandb_run):
-        self.file = open(path, "a", buffering=1)
+
+class MetricsLog:
+    """metrics.jsonl for scripts and tests, and the same records in wandb (x axis: global_step); path None: the
+    ranks other than 0, which write nothing."""
+
+    def __init__(self, path: Path | None, wandb_run):
+        self.file = open(path, "a", buffering=1) if path is not None else None
         self.wandb_run = wandb_run
 
     def log(self, global_step: int, metrics: dict) -> None:
-        self.file.write(json.dumps({"global_step": global_step, **metrics}) + "\n")
+        if self.file is not None:
+            self.file.write(json.dumps({"global_step": global_step, **metrics}) + "\n")
         if self.wandb_run is not None:
             self.wandb_run.log({"global_step": global_step, **metrics})
 
     def close(self) -> None:
-        self.file.close()
+        if self.file is not None:
+            self.file.close()
 
 
 def keep_freed_memory() -> None:
@@ -361,13 +376,203 @@ def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
     return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in s.items()} for s in states]
 
 
+# ----- the PPO loss of one minibatch --------------------------------------------------------------------------------
+@dataclass
+class RolloutBatch:
+    """One update's rollout, flattened to rows (this rank's envs x steps); laterals: the frozen columns' activations."""
+    obs: torch.Tensor
+    laterals: list[torch.Tensor] | None
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    old_logits: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    values: torch.Tensor
+
+
+def ppo_loss(model: PNN, batch: RolloutBatch, rows: torch.Tensor, kl_coeff: float, args: Args
+             ) -> tuple[torch.Tensor, dict]:
+    """RLlib's PPO loss, the mean over `rows` (eq. 2.31 with the clipped surrogate), and its parts as floats."""
+    laterals = [take_rows(h, rows) for h in batch.laterals] if batch.laterals is not None else None
+    logits, new_value = model(take_rows(batch.obs, rows), laterals=laterals)
+    new_logp_all = torch.log_softmax(logits, -1)
+    new_logprob = new_logp_all.gather(1, batch.actions[rows, None]).squeeze(1)
+    entropy = -(new_logp_all.exp() * new_logp_all).sum(-1)
+    logratio = new_logprob - batch.logprobs[rows]
+    ratio = logratio.exp()
+    old_logp_all = torch.log_softmax(batch.old_logits[rows], -1)
+    kl = (old_logp_all.exp() * (old_logp_all - new_logp_all)).sum(-1)  # KL(old || new), exact
+
+    mb_adv = batch.advantages[rows]
+    pg_loss = -torch.min(mb_adv * ratio, mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+    # RLlib (Ray 1.x) value clipping: the new value may move at most vf_clip from the old one
+    old_values, returns = batch.values[rows], batch.returns[rows]
+    v_clipped = old_values + (new_value - old_values).clamp(-args.vf_clip, args.vf_clip)
+    v_loss = torch.max((new_value - returns) ** 2, (v_clipped - returns) ** 2).mean()
+    loss = pg_loss + kl_coeff * kl.mean() + args.vf_coef * v_loss - args.ent_coef * entropy.mean()
+    with torch.no_grad():
+        stats = {"kl": kl.mean().item(), "policy_loss": pg_loss.item(), "value_loss": v_loss.item(),
+                 "entropy": entropy.mean().item(), "approx_kl": ((ratio - 1) - logratio).mean().item(),
+                 "clipfrac": ((ratio - 1.0).abs() > args.clip_coef).float().mean().item(), "loss": loss.item()}
+    return loss, stats
+
+
+# ----- torchrun: one process per rank, gradients averaged ------------------------------------------------------------
+@dataclass
+class Ranks:
+    """This process's place among torchrun's processes; without torchrun one process of rank 0 (nothing changes)."""
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    local_world_size: int = 1
+    device: torch.device = torch.device("cpu")  # where the collectives' tensors live (NCCL needs the GPU)
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:  # rank 0 alone writes wandb, metrics.jsonl, checkpoints and progress lines
+        return self.rank == 0
+
+
+def ranks_from_env() -> Ranks:
+    """The ranks torchrun describes in WORLD_SIZE, RANK, LOCAL_RANK, LOCAL_WORLD_SIZE (absent: one process)."""
+    names = ("WORLD_SIZE", "RANK", "LOCAL_RANK", "LOCAL_WORLD_SIZE")
+    try:
+        world_size, rank, local_rank, local_world_size = (int(os.environ.get(n, default))
+                                                          for n, default in zip(names, (1, 0, 0, 1)))
+    except ValueError:
+        raise SystemExit(f"error: environment {', '.join(f'{n}={os.environ.get(n)!r}' for n in names)}: expected "
+                         f"integers (as torchrun sets them)")
+    if not (world_size >= 1 and 0 <= rank < world_size and 0 <= local_rank < local_world_size <= world_size):
+        raise SystemExit(f"error: environment WORLD_SIZE={world_size} RANK={rank} LOCAL_RANK={local_rank} "
+                         f"LOCAL_WORLD_SIZE={local_world_size}: expected 0 <= RANK < WORLD_SIZE and "
+                         f"0 <= LOCAL_RANK < LOCAL_WORLD_SIZE <= WORLD_SIZE (as torchrun sets them)")
+    return Ranks(rank, world_size, local_rank, local_world_size)
+
+
+def check_split(args: Args, ranks: Ranks) -> None:
+    """--num-envs is the global count: each rank steps num_envs / world_size of them, and each rank's share of
+    a minibatch is minibatch_size / world_size rows, so the batch and minibatch mean what they mean in one process."""
+    if args.num_envs % ranks.world_size:
+        raise SystemExit(f"error: --num-envs {args.num_envs} is the number of envs over all {ranks.world_size} "
+                         f"torchrun processes and must divide by {ranks.world_size} (WORLD_SIZE)")
+    local_batch = args.num_envs // ranks.world_size * args.num_steps
+    if local_batch % args.num_minibatches:
+        raise SystemExit(f"error: --num-minibatches {args.num_minibatches} must divide each torchrun process's batch "
+                         f"of {args.num_envs // ranks.world_size} envs x {args.num_steps} steps = {local_batch} "
+                         f"(--num-envs {args.num_envs} over WORLD_SIZE {ranks.world_size})")
+
+
+def start_ranks(ranks: Ranks, cuda: bool) -> Ranks:
+    """Join torchrun's process group: NCCL with one GPU per local rank, gloo on CPU."""
+    import torch.distributed as dist
+
+    if cuda:
+        if torch.cuda.device_count() < ranks.local_world_size:
+            raise SystemExit(f"error: torchrun started {ranks.local_world_size} processes on this node but it has "
+                             f"{torch.cuda.device_count()} GPUs (one per process; --no-cuda trains on CPU with gloo)")
+        torch.cuda.set_device(ranks.local_rank)
+    dist.init_process_group(backend="nccl" if cuda else "gloo")
+    device = torch.device("cuda", ranks.local_rank) if cuda else torch.device("cpu")
+    return Ranks(ranks.rank, ranks.world_size, ranks.local_rank, ranks.local_world_size, device)
+
+
+def all_gather(ranks: Ranks, value) -> list:
+    """Every rank's `value` (any picklable object), in rank order, on every rank."""
+    if not ranks.distributed:
+        return [value]
+    import torch.distributed as dist
+
+    values = [None] * ranks.world_size
+    dist.all_gather_object(values, value)
+    return values
+
+
+def all_mean(ranks: Ranks, values: list[float]) -> list[float]:
+    """The mean over ranks of each value (one all-reduce, float64)."""
+    if not ranks.distributed:
+        return values
+    import torch.distributed as dist
+
+    t = torch.tensor(values, dtype=torch.float64, device=ranks.device)
+    dist.all_reduce(t)
+    return (t / ranks.world_size).tolist()
+
+
+def any_rank(ranks: Ranks, flag: bool) -> bool:
+    """True on every rank when it is True on any: stop decisions must be the same everywhere, or the ranks that go
+    on wait for the others in the next all-reduce for ever."""
+    return flag if not ranks.distributed else max(all_mean(ranks, [float(flag)])) > 0
+
+
+def average_gradients(parameters: list[torch.Tensor], ranks: Ranks) -> None:
+    """Replace each gradient by its mean over ranks (one all-reduce of all of them): with equal shares of the
+    minibatch per rank this is the gradient of the whole minibatch's mean loss."""
+    if not ranks.distributed:
+        return
+    import torch.distributed as dist
+
+    grads = [p.grad for p in parameters if p.grad is not None]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= ranks.world_size
+    offset = 0
+    for g in grads:
+        g.copy_(flat[offset:offset + g.numel()].view_as(g))
+        offset += g.numel()
+
+
+def parameters_sha256(parameters: list[torch.Tensor]) -> str:
+    """sha256 of the parameters' bytes: equal on all ranks after every step, checked at every checkpoint."""
+    digest = hashlib.sha256()
+    for p in parameters:
+        digest.update(p.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def global_mean_std(x: torch.Tensor, ranks: Ranks) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and (unbiased) std of `x` over all ranks' rows, two passes in float64 (x.mean(), x.std() in one process)."""
+    if not ranks.distributed:
+        return x.mean(), x.std()
+    import torch.distributed as dist
+
+    total = torch.tensor([x.double().sum().item(), x.numel()], dtype=torch.float64, device=ranks.device)
+    dist.all_reduce(total)
+    mean = total[0] / total[1]
+    squares = ((x.double() - mean) ** 2).sum().reshape(1).to(ranks.device)
+    dist.all_reduce(squares)
+    return mean.to(x.dtype), (squares[0] / (total[1] - 1)).sqrt().to(x.dtype)
+
+
+def global_explained_variance(values: torch.Tensor, returns: torch.Tensor, ranks: Ranks) -> float:
+    """1 - Var(returns - values) / Var(returns) over all ranks' rows (nan when the returns do not vary)."""
+    if not ranks.distributed:
+        y_pred, y_true = values.cpu().numpy(), returns.cpu().numpy()
+        var_y = np.var(y_true)
+        return float("nan") if var_y == 0 else float(1 - np.var(y_true - y_pred) / var_y)
+    y, d = returns.double(), (returns - values).double()
+    n, sy, syy, sd, sdd = all_mean(ranks, [y.numel(), y.sum().item(), (y * y).sum().item(), d.sum().item(),
+                                           (d * d).sum().item()])
+    var_y, var_d = syy / n - (sy / n) ** 2, sdd / n - (sd / n) ** 2
+    return float("nan") if var_y <= 0 else float(1 - var_d / var_y)
+
+
 # ----- training -----------------------------------------------------------------------------------------------------
 def train(args: Args) -> dict:
     keep_freed_memory()
+    ranks = ranks_from_env()  # under torchrun: this process's rank; else one process (nothing changes)
     resume_ckpt = None
     if args.resume:  # the interrupted run's args, with the changes a resume may make
         resume_ckpt = load_checkpoint(args.resume)
         args = resume_args(args, resume_ckpt["args"])
+        saved_world_size = resume_ckpt.get("world_size", 1)
+        if saved_world_size != ranks.world_size:  # env states and RNG streams are per rank
+            raise SystemExit(f"error: --resume {args.resume}: field 'world_size' is {saved_world_size}, this run has "
+                             f"{ranks.world_size} process(es) (WORLD_SIZE); resume with the run's torchrun "
+                             f"--nnodes x --nproc-per-node = {saved_world_size}")
+    check_split(args, ranks)
 
     # ---- stage inputs: the parent checkpoint and the Memento buffer must agree with each other and the env id
     parent = load_checkpoint(args.init_checkpoint) if args.init_checkpoint and resume_ckpt is None else None
@@ -396,20 +601,30 @@ def train(args: Args) -> dict:
     mode = ("base" if not args.init_checkpoint else "continued_base" if not args.memento_buffer
             else "memento_pnn" if args.add_column else "memento")
 
-    # ---- seeding
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    # ---- seeding (each rank samples its own actions and minibatches: seed + rank; rank 0 = a one-process run)
+    rank_seed = args.seed + ranks.rank
+    random.seed(rank_seed)
+    np.random.seed(rank_seed)
+    torch.manual_seed(rank_seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if ranks.distributed:
+        ranks = start_ranks(ranks, cuda=device.type == "cuda")
+        device = ranks.device
+    num_envs = args.num_envs // ranks.world_size  # this rank's envs (all of them in one process)
+    batch_size, minibatch_size = num_envs * args.num_steps, args.minibatch_size // ranks.world_size
 
     # ---- environments (memento_env.py: deepmind stack, or a Memento env when a buffer is given)
     # MinAtar's benchmark settings go only to MinAtar ids (an Atari env takes no such arguments)
     minatar = (dict(sticky_action_prob=args.minatar_sticky_action_prob,
                     difficulty_ramping=args.minatar_difficulty_ramping) if env_id.startswith("MinAtar/") else {})
-    envs = make_vector_env(env_id, args.num_envs, args.seed, memento_buffer=args.memento_buffer,
+    # every rank resets into states of the same buffer file; env seeds seed + rank * num_envs keep each env's
+    # stream distinct (CartPole seeds env i with seed + i); the node's cores are shared by its ranks' emulators
+    workers = {} if not ranks.distributed or not is_atari_id(env_id) else {
+        "num_workers": max(1, min(num_envs, (os.cpu_count() or 1) // ranks.local_world_size))}
+    envs = make_vector_env(env_id, num_envs, args.seed + ranks.rank * num_envs, memento_buffer=args.memento_buffer,
                            episodic_life=True, clip_rewards=args.clip_rewards,
-                           max_episode_frames=args.max_episode_frames, **minatar)
+                           max_episode_frames=args.max_episode_frames, **minatar, **workers)
     previous_threads = torch.get_num_threads()
     try:
         if args.torch_threads > 0:
@@ -432,7 +647,8 @@ def train(args: Args) -> dict:
         parent_columns = [{k: v.clone() for k, v in c.state_dict().items()} for c in model.columns[:-1]]
         # only the trainable (last) column is optimised; built after add_column so it holds the new column
         # fused: one kernel per step for all parameters (half the optimizer time of the per-tensor loop on CPU)
-        optimizer = torch.optim.Adam(model.trainable_parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+        trainable = list(model.trainable_parameters())
+        optimizer = torch.optim.Adam(trainable, lr=args.learning_rate, eps=1e-5, fused=True)
         column = model.num_columns  # 1-based number of the trained column
 
         lineage = {"mode": mode, "parent_checkpoint": args.init_checkpoint,
@@ -450,50 +666,57 @@ def train(args: Args) -> dict:
             optimizer.load_state_dict(resume_ckpt["optimizer"])
             state.update(resume_ckpt["train_state"])
             lineage = resume_ckpt["lineage"]
-            torch.set_rng_state(resume_ckpt["rng"]["torch"])
+            rng = resume_ckpt["rng"]
+            torch.set_rng_state(rng["torch_per_rank"][ranks.rank] if ranks.distributed else rng["torch"])
             # the updates after the checkpoint are run again: their records (a crash's) must not appear twice
-            dropped = drop_records_after(run_dir / "metrics.jsonl", state["global_step"])
+            dropped = drop_records_after(run_dir / "metrics.jsonl", state["global_step"]) if ranks.is_main else 0
             if dropped:
                 print(f"resume: dropped {dropped} metrics.jsonl records past step {state['global_step']:,} "
                       f"(written after {args.resume})", flush=True)
-            atomic_write(run_dir / "args.json", lambda f: f.write(json.dumps(asdict(args), indent=2).encode()))
         else:
+            # rank 0's name for all ranks: the default one holds the time, which differs between processes
             run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+            run_name = all_gather(ranks, run_name)[0]
             run_dir = Path("runs") / run_name
-            if run_dir.exists():
+            if any_rank(ranks, run_dir.exists()):  # every rank looked before rank 0 makes it
                 raise SystemExit(f"error: {run_dir}: run folder exists already (--resume {run_dir}/latest.pt "
                                  f"continues it; --run-name picks another)")
-            run_dir.mkdir(parents=True)
+            if ranks.is_main:
+                run_dir.mkdir(parents=True)
+        if ranks.is_main:
             atomic_write(run_dir / "args.json", lambda f: f.write(json.dumps(asdict(args), indent=2).encode()))
-        import wandb
+        wandb_run = None
+        if ranks.is_main:
+            import wandb
 
-        wandb_run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, name=run_dir.name,
-                               group=args.wandb_group, job_type=args.wandb_job_type,
-                               dir=str(run_dir), mode=args.wandb_mode, id=state["wandb_id"], resume="allow",
-                               config={**asdict(args), "mode": mode, "column": column, "lineage": lineage,
-                                       "env_info": envs.env_info}, settings=wandb.Settings(quiet=True))
-        state["wandb_id"] = wandb_run.id
-        wandb_run.define_metric("global_step")
-        wandb_run.define_metric("*", step_metric="global_step")
-        metrics = MetricsLog(run_dir / "metrics.jsonl", wandb_run)
+            wandb_run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, name=run_dir.name,
+                                   group=args.wandb_group, job_type=args.wandb_job_type,
+                                   dir=str(run_dir), mode=args.wandb_mode, id=state["wandb_id"], resume="allow",
+                                   config={**asdict(args), "mode": mode, "column": column, "lineage": lineage,
+                                           "env_info": envs.env_info, "world_size": ranks.world_size},
+                                   settings=wandb.Settings(quiet=True))
+            state["wandb_id"] = wandb_run.id
+            wandb_run.define_metric("global_step")
+            wandb_run.define_metric("*", step_metric="global_step")
+        metrics = MetricsLog(run_dir / "metrics.jsonl" if ranks.is_main else None, wandb_run)
 
         # ---- rollout storage
         if len(obs_shape) == 3:  # frames stored channels-last, the convs' layout: no conversion per minibatch
             c, h, w = obs_shape
-            obs = torch.zeros((args.num_steps, args.num_envs, h, w, c), dtype=torch.uint8, device=device
+            obs = torch.zeros((args.num_steps, num_envs, h, w, c), dtype=torch.uint8, device=device
                               ).permute(0, 1, 4, 2, 3)
         else:
-            obs = torch.zeros((args.num_steps, args.num_envs, *obs_shape), device=device)
-        actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
-        old_logits = torch.zeros((args.num_steps, args.num_envs, num_actions), device=device)
-        rewards, dones, values = (torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(3))
+            obs = torch.zeros((args.num_steps, num_envs, *obs_shape), device=device)
+        actions = torch.zeros((args.num_steps, num_envs), dtype=torch.long, device=device)
+        old_logits = torch.zeros((args.num_steps, num_envs, num_actions), device=device)
+        rewards, dones, values = (torch.zeros((args.num_steps, num_envs), device=device) for _ in range(3))
 
         if resume_ckpt is not None and resume_ckpt.get("env_states"):
-            # the games continue exactly where the interrupted run left them
-            next_obs_np = envs.restore_states(list(range(args.num_envs)),
-                                              env_states_from_checkpoint(resume_ckpt["env_states"]))
+            # the games continue exactly where the interrupted run left them (latest.pt: all ranks' envs in order)
+            mine = resume_ckpt["env_states"][ranks.rank * num_envs:(ranks.rank + 1) * num_envs]
+            next_obs_np = envs.restore_states(list(range(num_envs)), env_states_from_checkpoint(mine))
         else:
-            next_obs_np, _ = envs.reset(seed=args.seed)
+            next_obs_np, _ = envs.reset(seed=args.seed + ranks.rank * num_envs)
         next_obs = torch.as_tensor(next_obs_np, device=device).clone()
         lateral_store = None  # per layer: the frozen columns' activations (concatenated) over the whole batch
         recent_scores = collections.deque(state["recent_scores"], maxlen=args.score_window_episodes)
@@ -507,25 +730,38 @@ def train(args: Args) -> dict:
             env_states = None
             if name == "latest.pt" and hasattr(envs, "clone_states"):
                 try:
-                    env_states = env_states_to_checkpoint(envs.clone_states(list(range(args.num_envs))))
+                    env_states = env_states_to_checkpoint(envs.clone_states(list(range(num_envs))))
                 except Exception as e:  # e.g. workers gone after a crash: still write the model
                     print(f"warning: env states not saved ({e}); a resume starts new games", file=sys.stderr)
-            save_checkpoint(run_dir / name, model, env=envs.env_info, column=column, mode=mode, args=asdict(args),
-                            optimizer=optimizer.state_dict(), kl_coeff=state["kl_coeff"],
-                            global_step=state["global_step"], update=state["update"], train_state=dict(state),
-                            rng={"torch": torch.get_rng_state()}, lineage=lineage, env_states=env_states)
+            rng = {"torch": torch.get_rng_state()}
+            if ranks.distributed:  # every rank's games and RNG stream, so that a resume continues exactly
+                gathered = all_gather(ranks, (env_states, rng["torch"], parameters_sha256(trainable)))
+                if len({digest for _, _, digest in gathered}) > 1:
+                    raise RuntimeError(f"the torchrun ranks' parameters differ at update {state['update']} (sha256 "
+                                       f"{', '.join(d[:12] for _, _, d in gathered)}): a bug, not saved")
+                env_states = (None if any(e is None for e, _, _ in gathered)
+                              else [s for e, _, _ in gathered for s in e])
+                rng["torch_per_rank"] = [r for _, r, _ in gathered]
+            if ranks.is_main:
+                save_checkpoint(run_dir / name, model, env=envs.env_info, column=column, mode=mode,
+                                args=asdict(args), optimizer=optimizer.state_dict(), kl_coeff=state["kl_coeff"],
+                                global_step=state["global_step"], update=state["update"], train_state=dict(state),
+                                rng=rng, lineage=lineage, env_states=env_states, world_size=ranks.world_size)
             if name == "latest.pt":
                 latest_update = state["update"]
 
-        print(f"{mode} | {env_id} | column {column}/{model.num_columns} | {num_updates} updates of "
-              f"{args.batch_size} steps | run dir {run_dir}", flush=True)
-        stop = StopFlag()
+        log = print if ranks.is_main else lambda *a, **k: None  # progress lines from rank 0 only
+        log(f"{mode} | {env_id} | column {column}/{model.num_columns} | {num_updates} updates of "
+            f"{args.batch_size} steps | run dir {run_dir}"
+            + (f" | {ranks.world_size} processes of {num_envs} envs" if ranks.distributed else ""), flush=True)
+        # torchrun forwards a signal to its workers that SLURM sends them as well: there only SIGINT twice aborts
+        stop = StopFlag(repeated_sigterm_aborts=not ranks.distributed)
         start_time, start_step = time.time(), state["global_step"]
         last_losses: dict = {}
         update_times = collections.deque(maxlen=ETA_WINDOW_UPDATES)
         at_update_boundary = True  # False while an update is half done: such a state is never written
         try:
-            while state["update"] < num_updates and not stop.requested:
+            while state["update"] < num_updates and not stop_agreed(stop, ranks):
                 at_update_boundary = False
                 state["update"] += 1
                 update_start = time.time()
@@ -534,6 +770,7 @@ def train(args: Args) -> dict:
 
                 # ---- rollout: num_steps agent steps in each env with the trained column
                 model.eval()
+                finished = []  # this rank's games that ended: (global_step, return, score, length)
                 for step in range(args.num_steps):
                     obs[step] = next_obs
                     with torch.no_grad():
@@ -544,15 +781,15 @@ def train(args: Args) -> dict:
                         if laterals is not None:
                             if lateral_store is None:
                                 lateral_store = [torch.empty(
-                                    (args.batch_size, *h.shape[1:]), device=device,
+                                    (batch_size, *h.shape[1:]), device=device,
                                     memory_format=torch.channels_last if h.dim() == 4 else torch.contiguous_format)
                                     for h in laterals]
-                            rows = slice(step * args.num_envs, (step + 1) * args.num_envs)  # = rows of b_obs
+                            rows = slice(step * num_envs, (step + 1) * num_envs)  # = rows of batch.obs
                             for h, store in zip(laterals, lateral_store):
                                 store[rows] = h
                     actions[step], values[step], old_logits[step] = action, value, logits
                     next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
-                    state["global_step"] += args.num_envs
+                    state["global_step"] += args.num_envs  # agent steps over all ranks
                     next_obs = torch.as_tensor(next_obs_np, device=device)  # a fresh array from the vector env
                     rewards[step] = torch.as_tensor(reward, device=device, dtype=torch.float32)
                     dones[step] = torch.as_tensor(np.logical_or(terminated, truncated), device=device,
@@ -560,12 +797,18 @@ def train(args: Args) -> dict:
                     if "episode" in infos:
                         episode = infos["episode"]
                         for i in np.flatnonzero(infos["_episode"]):
-                            recent_scores.append(float(episode["score"][i]))
-                            state["episodes"] += 1
-                            metrics.log(state["global_step"], {
-                                "charts/episodic_return": float(episode["r"][i]),
-                                "charts/game_score": float(episode["score"][i]),
-                                "charts/episodic_length": int(episode["l"][i])})
+                            finished.append((state["global_step"], float(episode["r"][i]),
+                                             float(episode["score"][i]), int(episode["l"][i])))
+                # every rank's games, in step order (rank by rank within a step): all ranks then hold the same
+                # smoothed score, so best.pt, the plateau and the stop decision agree
+                games = sorted(((g, r) for r, mine in enumerate(all_gather(ranks, finished)) for g in mine),
+                               key=lambda game: game[0][0])
+                for (step_of_end, episodic_return, score, length), rank in games:
+                    recent_scores.append(score)
+                    state["episodes"] += 1
+                    metrics.log(step_of_end, {"charts/episodic_return": episodic_return, "charts/game_score": score,
+                                              "charts/episodic_length": length,
+                                              **({"rank": rank} if ranks.distributed else {})})
 
                 rollout_seconds = time.time() - update_start
                 # log pi_old(a|s) of the whole fragment in one op (not one per step)
@@ -577,66 +820,47 @@ def train(args: Args) -> dict:
                 advantages, returns = compute_gae(rewards, values, dones, next_value, args.gamma, args.gae_lambda)
 
                 # ---- PPO update of the trainable column
-                b_obs = obs.reshape(-1, *obs_shape)  # a view; frames stay channels-last through every gather
-                b_actions, b_logprobs = actions.reshape(-1), logprobs.reshape(-1)
-                b_old_logits = old_logits.reshape(-1, num_actions)
-                b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
-                if args.norm_adv:  # RLlib standardises over the whole train batch
-                    b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + 1e-8)
-                # frozen columns are fixed: their activations from the rollout serve every epoch (no recomputation)
-                b_laterals = lateral_store
+                b_advantages = advantages.reshape(-1)
+                if args.norm_adv:  # RLlib standardises over the whole train batch (all ranks' rows)
+                    mean, std = global_mean_std(b_advantages, ranks)
+                    b_advantages = (b_advantages - mean) / (std + 1e-8)
+                # frames stay channels-last through every gather (a view); the frozen columns' activations from the
+                # rollout serve every epoch (no recomputation)
+                batch = RolloutBatch(obs=obs.reshape(-1, *obs_shape), laterals=lateral_store,
+                                     actions=actions.reshape(-1), logprobs=logprobs.reshape(-1),
+                                     old_logits=old_logits.reshape(-1, num_actions), advantages=b_advantages,
+                                     returns=returns.reshape(-1), values=values.reshape(-1))
 
                 model.train()
                 for epoch in range(args.update_epochs):
                     epoch_kls, epoch_stats = [], collections.defaultdict(list)
-                    for mb in torch.randperm(args.batch_size, device=device).split(args.minibatch_size):
-                        laterals = [take_rows(h, mb) for h in b_laterals] if b_laterals is not None else None
-                        logits, new_value = model(take_rows(b_obs, mb), laterals=laterals)
-                        new_logp_all = torch.log_softmax(logits, -1)
-                        new_logprob = new_logp_all.gather(1, b_actions[mb, None]).squeeze(1)
-                        entropy = -(new_logp_all.exp() * new_logp_all).sum(-1)
-                        logratio = new_logprob - b_logprobs[mb]
-                        ratio = logratio.exp()
-                        old_logp_all = torch.log_softmax(b_old_logits[mb], -1)
-                        kl = (old_logp_all.exp() * (old_logp_all - new_logp_all)).sum(-1)  # KL(old || new), exact
-
-                        mb_adv = b_advantages[mb]
-                        pg_loss = -torch.min(mb_adv * ratio,
-                                             mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
-                        # RLlib (Ray 1.x) value clipping: the new value may move at most vf_clip from the old one
-                        v_clipped = b_values[mb] + (new_value - b_values[mb]).clamp(-args.vf_clip, args.vf_clip)
-                        v_loss = torch.max((new_value - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
-                        # eq. 2.31 with the clipped surrogate: RLlib's PPO loss
-                        loss = (pg_loss + state["kl_coeff"] * kl.mean() + args.vf_coef * v_loss
-                                - args.ent_coef * entropy.mean())
-
+                    # this rank's share of each minibatch: minibatch_size / world_size of its own rows
+                    for mb in torch.randperm(batch_size, device=device).split(minibatch_size):
+                        loss, stats = ppo_loss(model, batch, mb, state["kl_coeff"], args)
                         optimizer.zero_grad()
                         loss.backward()
+                        average_gradients(trainable, ranks)  # every rank steps Adam with the same gradient
                         if args.max_grad_norm is not None:
-                            torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), args.max_grad_norm)
+                            torch.nn.utils.clip_grad_norm_(trainable, args.max_grad_norm)
                         optimizer.step()
 
-                        with torch.no_grad():
-                            epoch_kls.append(kl.mean().item())
-                            epoch_stats["policy_loss"].append(pg_loss.item())
-                            epoch_stats["value_loss"].append(v_loss.item())
-                            epoch_stats["entropy"].append(entropy.mean().item())
-                            epoch_stats["approx_kl"].append(((ratio - 1) - logratio).mean().item())
-                            epoch_stats["clipfrac"].append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
-                            epoch_stats["loss"].append(loss.item())
+                        epoch_kls.append(stats["kl"])
+                        for k, v in stats.items():
+                            if k != "kl":
+                                epoch_stats[k].append(v)
 
                 sgd_seconds = time.time() - update_start - rollout_seconds
                 # beta from the mean KL of the last epoch (RLlib's sampled KL): RLlib's rule or eq. 2.32
-                measured_kl = float(np.mean(epoch_kls))
+                # (the mean over ranks: every rank ran as many minibatches of the same size)
+                means = all_mean(ranks, [float(np.mean(epoch_kls))] + [float(np.mean(v)) for v in epoch_stats.values()])
+                measured_kl = means[0]
                 kl_coeff_used = state["kl_coeff"]
                 state["kl_coeff"] = KL_ADAPTATION[args.kl_adaptation](state["kl_coeff"], measured_kl, args.kl_target)
 
                 # ---- logging, best checkpoint, plateau
-                y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
-                var_y = np.var(y_true)
-                explained_var = float("nan") if var_y == 0 else float(1 - np.var(y_true - y_pred) / var_y)
+                explained_var = global_explained_variance(batch.values, batch.returns, ranks)
                 sps = int((state["global_step"] - start_step) / (time.time() - start_time))
-                last_losses = {f"losses/{k}": float(np.mean(v)) for k, v in epoch_stats.items()}
+                last_losses = {f"losses/{k}": v for k, v in zip(epoch_stats, means[1:])}
                 update_metrics = {**last_losses, "losses/explained_variance": explained_var,
                                   "ppo/kl": measured_kl, "ppo/kl_coeff": kl_coeff_used,
                                   "charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
@@ -659,7 +883,7 @@ def train(args: Args) -> dict:
                             state["score_history"], args.plateau_window_steps, args.plateau_min_improvement):
                         state["plateau_step"] = state["global_step"]
                         update_metrics["plateau/plateau_step"] = state["plateau_step"]
-                        print(f"plateau detected at step {state['plateau_step']:,}: smoothed game score "
+                        log(f"plateau detected at step {state['plateau_step']:,}: smoothed game score "
                               f"{smoothed:.1f}, best {state['best_score']:.1f} (update {state['best_update']})",
                               flush=True)
                         if args.stop_on_plateau:
@@ -671,7 +895,7 @@ def train(args: Args) -> dict:
 
                 update_times.append(time.time() - update_start)
                 eta = (num_updates - state["update"]) * float(np.mean(update_times))
-                print(f"update {state['update']}/{num_updates} | step {state['global_step']:,} | score "
+                log(f"update {state['update']}/{num_updates} | step {state['global_step']:,} | score "
                       f"{'-' if smoothed is None else f'{smoothed:.1f}'} (mean of last {len(recent_scores)}/"
                       f"{args.score_window_episodes} ep, {state['episodes']} ep done) | SPS {sps} | "
                       f"kl {measured_kl:.4f} beta {kl_coeff_used:.3g} | ETA {format_duration(eta)}", flush=True)
@@ -683,7 +907,8 @@ def train(args: Args) -> dict:
                 kept = "no latest.pt yet" if latest_update is None else f"latest.pt keeps update {latest_update}"
                 print(f"aborted in update {state['update']}: not saved, {kept}", file=sys.stderr, flush=True)
             metrics.close()
-            wandb_run.finish()
+            if wandb_run is not None:
+                wandb_run.finish()
 
         frozen_unchanged = all(
             all(torch.equal(v, parent_columns[c][k]) for k, v in model.columns[c].state_dict().items())
@@ -695,7 +920,7 @@ def train(args: Args) -> dict:
         best = (f"best smoothed game score {state['best_score']:.1f} at update {state['best_update']} -> "
                 f"{run_dir / 'best.pt'}" if state["best_update"] is not None else
                 f"no best.pt (it needs {args.score_window_episodes} finished games, --score-window-episodes)")
-        print(f"\n{'interrupted' if summary['interrupted'] else 'done'}: {mode}, column {column} of {env_id}; "
+        log(f"\n{'interrupted' if summary['interrupted'] else 'done'}: {mode}, column {column} of {env_id}; "
               f"this session {state['global_step'] - start_step:,} agent steps in "
               f"{format_duration(time.time() - start_time)}; run total {state['global_step']:,} of "
               f"{args.total_timesteps:,} agent steps; {best}; latest -> {run_dir / 'latest.pt'}"
@@ -704,6 +929,10 @@ def train(args: Args) -> dict:
     finally:
         envs.close()
         torch.set_num_threads(previous_threads)
+        if ranks.distributed:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
 
 
 if __name__ == "__main__":

@@ -334,3 +334,35 @@ def test_ctrl_c_writes_finished_episodes_as_partial_and_leaves_output_untouched(
     index = prov["episodes"]["index"]
     assert index == sorted(set(index)) and index[0] == 0  # finished episodes, sorted by episode index
     assert json.loads(ev.summary_path(ev.partial_path(out)).read_text())["partial"] is True
+
+
+def test_every_summary_key_is_documented_and_paths_are_absolute(random_run):
+    _, (path, summary) = random_run
+    documented = {k.strip() for keys in ev.SUMMARY_KEYS for k in keys.split(",")}
+    assert set(summary) <= documented, set(summary) - documented
+    assert Path(summary["buffer"]).is_absolute() and Path(summary["checkpoint"]).is_absolute()
+    assert Path(summary["buffer"]) == Path(path).resolve()
+
+
+def test_fire_after_life_loss_relaunches_the_ball_of_an_agent_that_never_fires(work, breakout_ckpt):
+    """Issue 17.5: a NOOP-only Breakout agent idles to the frame cap after its first lost life (App. B); with
+    --fire-after-life-loss its games end by game over, and the summary counts the idle time of capped games."""
+    outcomes = {}
+    for fire in (False, True):
+        envs = make_vector_env(BREAKOUT, 1, 0, episodic_life=False, clip_rewards=False, max_episode_frames=8000,
+                               num_workers=0, fire_after_life_loss=fire)
+        envs.reset()
+        summed = 0.0
+        for _ in range(2500):
+            _, reward, term, trunc, info = envs.step(np.zeros(1, np.int64))
+            summed += float(reward[0])
+            if "episode" in info:
+                outcomes[fire] = (bool(term[0]), bool(trunc[0]), float(info["episode"]["r"][0]), summed)
+                break
+        envs.close()
+    assert outcomes[False][:2] == (False, True)  # never relaunched: truncated at the cap
+    assert outcomes[True][:2] == (True, False)  # FIRE pressed for it: all lives lost, game over
+    assert outcomes[True][2] == outcomes[True][3]  # the injected steps' rewards are in the step rewards
+    _, (_, summary) = run_eval(work / "idle.npz", breakout_ckpt, num_episodes=2, max_episode_frames=2000)
+    if summary["episodes_truncated"]:
+        assert summary["truncated_idle_agent_steps"]["max"] > 0

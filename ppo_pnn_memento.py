@@ -1,13 +1,17 @@
 """PPO trainer for the base, Memento and Memento-PNN agents (thesis Sec. 3.3, 4.1.4), in the style of CleanRL.
 
 One script, four modes, chosen by flags:
-    base agent          python ppo_pnn_memento.py --env-id BreakoutNoFrameskip-v4
-    continued base      python ppo_pnn_memento.py --init-checkpoint runs/base/best.pt
-    Memento-PNN         python ppo_pnn_memento.py --init-checkpoint runs/base/best.pt --memento-buffer buf1.npz
-    Memento agent       python ppo_pnn_memento.py --init-checkpoint runs/base/best.pt --memento-buffer buf1.npz \
-                            --no-add-column
+    base agent      python ppo_pnn_memento.py --env-id BreakoutNoFrameskip-v4
+    continued base  python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt
+    Memento-PNN     python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --memento-buffer b1.npz
+    Memento agent   python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --memento-buffer b1.npz --no-add-column
+
+Defaults are Table 4.1 plus the RLlib Atari PPO settings the thesis ran with. Under torchrun (torchrun
+--nproc-per-node G ppo_pnn_memento.py ...) each of the G processes steps num_envs / G of the envs and the
+gradients are averaged over them: the batch, the minibatch and every default mean what they mean in one process.
+
 Read top to bottom: Args, setup (checkpoint, buffer, envs, model), rollout, GAE, PPO update, logging,
-checkpoints. Defaults are Table 4.1 plus the RLlib Atari PPO settings the thesis ran with.
+checkpoints.
 """
 
 from __future__ import annotations
@@ -39,13 +43,16 @@ class Args:
     exp_name: str = Path(__file__).stem
     """the name of this experiment (part of the run name)"""
     run_name: str | None = None
-    """the run folder runs/<run_name> (default: {env_id}__{exp_name}__{seed}__{unix time}, as CleanRL)"""
+    """the run folder runs/<run_name>"""
     seed: int = 1
     """seed of the experiment (torch, envs, new column initialisation)"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic CPU algorithms"""
     cuda: bool = True
-    """use the GPU when one is available"""
+    """use the GPU when one is available (CleanRL's flag; --no-cuda is --device cpu)"""
+    device: str = "auto"
+    """torch device, as the evaluator's --device: auto (cuda if available and --cuda, else cpu), cpu, cuda,
+    cuda:N (under torchrun: auto or cuda, each process takes the GPU of its LOCAL_RANK)"""
     wandb_mode: Literal["online", "offline", "disabled"] = "offline"
     """wandb mode: offline needs no account or network (`wandb sync runs/<run>/wandb/offline-run-*` later)"""
     wandb_project: Annotated[str, tyro.conf.arg(aliases=("--wandb-project-name",))] = "memento-pnn"
@@ -62,9 +69,9 @@ class Args:
 
     # Environment and stage inputs
     env_id: str | None = None
-    """the game id (default: the init checkpoint's game, else BreakoutNoFrameskip-v4)"""
+    """the game id: an Atari <Game>NoFrameskip-v4, MinAtar/<Game>-v1, or a vector-observation gymnasium id"""
     init_checkpoint: str | None = None
-    """checkpoint to start from (continued base, Memento or Memento-PNN); None trains a fresh base agent"""
+    """checkpoint to start from (continued base, Memento or Memento-PNN)"""
     memento_buffer: str | None = None
     """Memento buffer (.npz from evaluate_memento_buffer.py): train on the Memento environment it defines"""
     add_column: bool = True
@@ -75,7 +82,8 @@ class Args:
     lineage): a deliberate experiment, recorded in the lineage as foreign_buffer"""
     resume: str | None = None
     """continue an interrupted run from its runs/<run>/latest.pt; the other flags come from it, and only
-    --total-timesteps, the wandb flags, --save-every-updates, --torch-threads and the plateau flags may change"""
+    --total-timesteps, the wandb flags, --save-every-updates, --torch-threads, --cuda, --device and the plateau
+    flags may change"""
     total_timesteps: int = 100_000_000
     """total agent steps (over all envs) of this run (Sec. 4.1.2: 100M after the checkpoint)"""
     max_episode_frames: int = 108_000
@@ -91,7 +99,7 @@ class Args:
     learning_rate: float = 5e-5
     """the Adam learning rate"""
     anneal_lr: bool = False
-    """linearly anneal the learning rate to 0 over the run"""
+    """linearly anneal the learning rate to 0 over the run (off, as in the thesis; CleanRL's default is on)"""
     num_envs: int = 50
     """parallel environments (50 x 100 steps = the 5000-sample batch of Table 4.1)"""
     num_steps: int = 100
@@ -106,13 +114,14 @@ class Args:
     gae_lambda: float = 0.95
     """GAE lambda (Table 4.1)"""
     norm_adv: bool = True
-    """standardise advantages over the whole batch (RLlib)"""
+    """standardise advantages over the whole batch (RLlib; CleanRL's --norm-adv does it per minibatch)"""
     clip_coef: float = 0.1
     """PPO surrogate clip epsilon (Table 4.1)"""
     kl_coeff: float = 0.5
     """initial coefficient beta of the KL penalty (Table 4.1)"""
     kl_target: float = 0.01
-    """KL target d_target for adapting beta (Table 4.1, eq. 2.32)"""
+    """target d_target of the adaptive KL penalty, which beta follows (Table 4.1, eq. 2.32); not CleanRL's
+    --target-kl, which stops the epochs early"""
     kl_adaptation: Literal["rllib", "eq2.32"] = "rllib"
     """rule adapting beta after each update: rllib (RLlib's update_kl, which produced the thesis's numbers:
     x1.5 above 2 d_target, x0.5 below d_target / 2) or eq2.32 (as the thesis writes it: x2 above 1.5 d_target,
@@ -122,9 +131,10 @@ class Args:
     vf_coef: float = 1.0
     """value loss coefficient"""
     vf_clip: float = 10.0
-    """value clipping: the new value may move at most this far from the rollout's value"""
+    """value clipping: the new value may move at most this far from the rollout's value (RLlib's vf_clip_param;
+    CleanRL's --clip-vloss clips by --clip-coef instead)"""
     max_grad_norm: float | None = None
-    """global gradient-norm clip (None: off, as in the thesis)"""
+    """global gradient-norm clip (CleanRL's default is 0.5)"""
     alpha_init: float = 0.01
     """initial value of the new column's adapter scalars alpha (Table 4.1)"""
     mlp_hidden: tuple[int, ...] = (64, 64)
@@ -206,7 +216,7 @@ def plateau_reached(history: list[tuple[int, float]], window_steps: int, min_imp
 # flags a resume may change: how long the run goes on, where it reports, how it runs; not what it learns
 RESUME_MAY_CHANGE = ("total_timesteps", "wandb_mode", "wandb_project", "wandb_entity", "wandb_group",
                      "wandb_job_type", "save_every_updates", "stop_on_plateau", "plateau_window_steps",
-                     "plateau_min_improvement", "torch_threads")
+                     "plateau_min_improvement", "torch_threads", "cuda", "device")
 # a flag's value before it existed: a checkpoint written by an older trainer resumes the way it ran
 VALUE_BEFORE_THE_FLAG = {"kl_adaptation": "eq2.32"}
 
@@ -452,6 +462,26 @@ def ranks_from_env() -> Ranks:
     return Ranks(rank, world_size, local_rank, local_world_size)
 
 
+def training_device(args: Args, ranks: Ranks) -> torch.device:
+    """--device with CleanRL's --cuda: auto is cuda when there is a GPU and --cuda, else cpu."""
+    if args.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    try:
+        device = torch.device(args.device)
+    except RuntimeError:
+        raise SystemExit(f"error: --device {args.device!r}: expected auto, cpu, cuda or cuda:N") from None
+    if device.type not in ("cpu", "cuda"):
+        raise SystemExit(f"error: --device {args.device!r}: expected auto, cpu, cuda or cuda:N")
+    if device.type == "cuda" and not args.cuda:
+        raise SystemExit(f"error: --device {args.device} contradicts --no-cuda (which is --device cpu)")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"error: --device {args.device}: CUDA is not available on this machine")
+    if device.index is not None and ranks.distributed:
+        raise SystemExit(f"error: --device {args.device} under torchrun: each process takes the GPU of its "
+                         f"LOCAL_RANK, expected --device cuda (or auto)")
+    return device
+
+
 def check_split(args: Args, ranks: Ranks) -> None:
     """--num-envs is the global count: each rank steps num_envs / world_size of them, and each rank's share of
     a minibatch is minibatch_size / world_size rows, so the batch and minibatch mean what they mean in one process."""
@@ -607,7 +637,7 @@ def train(args: Args) -> dict:
     np.random.seed(rank_seed)
     torch.manual_seed(rank_seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = training_device(args, ranks)
     if ranks.distributed:
         ranks = start_ranks(ranks, cuda=device.type == "cuda")
         device = ranks.device
@@ -935,9 +965,76 @@ def train(args: Args) -> dict:
             dist.destroy_process_group()
 
 
+# ----- command line: --help in Args' sections, the flags flat as CleanRL's -----------------------------------------
+# the first field of each section of Args (as its comments divide it) -> the --help group it opens and its title
+HELP_SECTIONS = {"exp_name": ("run", "Run, logging and hardware"),
+                 "env_id": ("stage", "Game and stage inputs (the four modes: base, continued base, Memento-PNN, "
+                                     "Memento; see the description above)"),
+                 "learning_rate": ("ppo", "PPO: Table 4.1 and RLlib's Atari PPO, as the thesis ran it"),
+                 "save_every_updates": ("checkpoints", "Checkpoints and plateau")}
+# what a flag does when it is not given, for --help instead of "(default: None)"
+HELP_UNSET = {"run_name": "{env_id}__{exp_name}__{seed}__{unix time}, as CleanRL",
+              "wandb_entity": "your wandb default entity", "wandb_group": "none", "wandb_job_type": "none",
+              "env_id": "the checkpoint's game, else BreakoutNoFrameskip-v4",
+              "init_checkpoint": "none: a fresh base agent", "memento_buffer": "none: the normal game",
+              "resume": "none: a new run", "max_grad_norm": "off, as in the thesis"}
+METAVARS = {"run_name": "NAME", "wandb_entity": "STR", "wandb_group": "STR", "wandb_job_type": "STR",
+            "env_id": "ID", "init_checkpoint": "PATH", "memento_buffer": "PATH", "resume": "PATH",
+            "max_grad_norm": "FLOAT", "device": "{auto,cpu,cuda,cuda:N}"}
+
+
+def field_docstrings(cls) -> dict[str, str]:
+    """The docstring under each field of a dataclass (what tyro shows as help), read from its source."""
+    import ast
+    import inspect
+
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    return {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}
+
+
+def cli_sections() -> type:
+    """Args as one dataclass per section, each a --help group whose flags keep their flat names."""
+    import typing
+    from dataclasses import field, fields, make_dataclass
+
+    hints, docs = typing.get_type_hints(Args, include_extras=True), field_docstrings(Args)
+    groups: dict[str, tuple[str, list]] = {}
+    for f in fields(Args):
+        if f.name in HELP_SECTIONS:
+            groups[HELP_SECTIONS[f.name][0]] = (HELP_SECTIONS[f.name][1], [])
+        unset = f"(default: {HELP_UNSET[f.name]})" if f.name in HELP_UNSET else None
+        marker = tyro.conf.arg(help=docs[f.name], metavar=METAVARS.get(f.name), help_behavior_hint=unset)
+        list(groups.values())[-1][1].append((f.name, Annotated[hints[f.name], marker], field(default=f.default)))
+    # CleanRL's --track: a command-line spelling of --wandb-mode online, not a field of Args
+    track = tyro.conf.arg(help="CleanRL's --track: the same as --wandb-mode online")
+    groups["run"][1].insert(groups["run"][1].index(next(x for x in groups["run"][1] if x[0] == "wandb_mode")),
+                            ("track", Annotated[bool, track], field(default=False)))
+    sections = []
+    for name, (title, section_fields) in groups.items():
+        section = make_dataclass(name, section_fields)
+        section.__doc__ = title
+        sections.append((name, Annotated[section, tyro.conf.OmitArgPrefixes], field(default_factory=section)))
+    return make_dataclass("ppo_pnn_memento", sections)
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """The command line as Args (tyro, with the module docstring as the description)."""
+    from dataclasses import asdict as fields_of
+
+    # the description is the docstring up to its last paragraph, which is for readers of the code
+    cli = tyro.cli(cli_sections(), args=argv, description=__doc__.split("\nRead top to bottom")[0])
+    flat = {k: v for section in fields_of(cli).values() for k, v in section.items()}
+    if flat.pop("track"):
+        if flat["wandb_mode"] == "disabled":
+            raise SystemExit("error: --track logs to wandb online, --wandb-mode disabled turns it off: pass one")
+        flat["wandb_mode"] = "online"
+    return Args(**flat)
+
+
 if __name__ == "__main__":
     try:
-        result = train(tyro.cli(Args))
+        result = train(parse_args())
     except ValueError as e:  # one-line errors from checkpoint / buffer / env validation
         raise SystemExit(f"error: {e}")
     except KeyboardInterrupt:  # second Ctrl-C: train() said what latest.pt holds; no traceback

@@ -1,6 +1,7 @@
 """ppo_pnn_memento.py on real ROMs: the four modes, refusal of mismatched inputs, best.pt, run settings, resume,
 and PPO learning."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -233,3 +234,43 @@ def test_ppo_learns_cartpole(two_torch_threads):
     mean_of_20 = np.convolve(returns, np.ones(20) / 20, mode="valid")  # mean return of 20 consecutive episodes
     assert mean_of_20[:10].max() < 100  # it starts near random play (~22) ...
     assert mean_of_20.max() >= 400, mean_of_20.max()  # ... and reaches a mean return >= 400 within 100k steps
+
+
+# ----- the command line -------------------------------------------------------------------------------------------
+def test_help_shows_the_sections_the_description_and_what_differs_from_cleanrl():
+    result = subprocess.run([sys.executable, str(ROOT / "ppo_pnn_memento.py"), "--help"], capture_output=True,
+                            text=True, timeout=120, env={**os.environ, "COLUMNS": "120"})
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    headings = ["run options", "stage options", "ppo options", "checkpoints options"]
+    assert all(h in out for h in headings)
+    assert [out.index(h) for h in headings] == sorted(out.index(h) for h in headings)
+    assert "One script, four modes" in out.split(headings[0])[0]  # the docstring is the description
+    assert "{None}" not in out and "(default: None)" not in out  # no None types or defaults shown for unset flags
+    assert out.count("(default: {env_id}__{exp_name}__{seed}__{unix time}") == 1
+    section_of = {h: out.split(h)[1].split("options ─")[0] for h in headings}
+    assert "--num-envs INT" in section_of["ppo options"]
+    assert "--init-checkpoint PATH" in section_of["stage options"]
+    assert "--stop-on-plateau" in section_of["checkpoints options"] and "--track" in section_of["run options"]
+    text = " ".join(out.replace("│", " ").split())  # the help's words, without the boxes and line breaks
+    assert "not CleanRL's --target-kl" in text  # a CleanRL-like name with another meaning says so
+    for f in dataclasses.fields(Args):  # every field is a flag under its flat name (pipeline.py, README use them)
+        assert f"--{f.name.replace('_', '-')}" in out, f.name
+
+
+def test_command_line_keeps_flat_flags_and_takes_cleanrls_track_and_the_evaluators_device():
+    assert ppo_pnn_memento.parse_args([]) == Args()
+    args = ppo_pnn_memento.parse_args(["--track", "--num-envs", "4", "--wandb-project-name", "p", "--no-cuda",
+                                       "--device", "cpu", "--mlp-hidden", "3", "4"])
+    assert args == Args(wandb_mode="online", num_envs=4, wandb_project="p", cuda=False, device="cpu",
+                        mlp_hidden=(3, 4))
+    with pytest.raises(SystemExit, match=r"^error: --track logs to wandb online, --wandb-mode disabled"):
+        ppo_pnn_memento.parse_args(["--track", "--wandb-mode", "disabled"])
+    cases = [(dict(device="tpu"), "^error: --device 'tpu': expected auto, cpu, cuda or cuda:N$"),
+             (dict(device="cuda", cuda=False), r"^error: --device cuda contradicts --no-cuda")]
+    if not torch.cuda.is_available():
+        cases.append((dict(device="cuda"), "^error: --device cuda: CUDA is not available on this machine$"))
+    for flags, message in cases:
+        with pytest.raises(SystemExit, match=message):
+            train(Args(**TINY, **flags))
+    assert not Path("runs").exists()  # refused before any run folder

@@ -946,7 +946,10 @@ def train(args: Args) -> dict:
         summary = {"run_dir": str(run_dir), "mode": mode, "column": column, "global_step": state["global_step"],
                    "updates": state["update"], "best_score": state["best_score"], "best_update": state["best_update"],
                    "plateau_step": state["plateau_step"], "frozen_columns_unchanged": frozen_unchanged,
-                   "interrupted": stop.requested and state["update"] < num_updates, **last_losses}
+                   # a stop on the plateau (--stop-on-plateau) is a finished run, not an interruption
+                   "interrupted": (stop.requested and state["update"] < num_updates
+                                   and not (args.stop_on_plateau and state["plateau_step"] is not None)),
+                   **last_losses}
         best = (f"best smoothed game score {state['best_score']:.1f} at update {state['best_update']} -> "
                 f"{run_dir / 'best.pt'}" if state["best_update"] is not None else
                 f"no best.pt (it needs {args.score_window_episodes} finished games, --score-window-episodes)")
@@ -954,7 +957,10 @@ def train(args: Args) -> dict:
               f"this session {state['global_step'] - start_step:,} agent steps in "
               f"{format_duration(time.time() - start_time)}; run total {state['global_step']:,} of "
               f"{args.total_timesteps:,} agent steps; {best}; latest -> {run_dir / 'latest.pt'}"
-              + ("" if frozen_unchanged else " (WARNING: frozen columns changed)"), flush=True)
+              + ("" if frozen_unchanged else " (WARNING: frozen columns changed)")
+              + (f"\ncurves: wandb leet {run_dir / 'wandb'}" if args.wandb_mode != "disabled" else
+                 f"\ncurves: {run_dir / 'metrics.jsonl'} (wandb disabled)")
+              + "; tables and Fig. 4.3 of several runs: python report.py <pipeline or run folders>", flush=True)
         return summary
     finally:
         envs.close()

@@ -146,3 +146,14 @@ def test_trainer_evaluator_and_column_2_run_on_every_game(game, tmp_path, monkey
     model = PNN.from_checkpoint(Path(col2["run_dir"]) / "latest.pt")
     assert model.num_columns == 2 and model.obs_shape == (CHANNELS[game], 10, 10)
     os.remove(out)
+
+
+def test_a_stop_on_the_plateau_is_a_finished_run_not_an_interruption(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    summary = train(Args(env_id="MinAtar/Breakout-v1", num_envs=4, num_steps=32, num_minibatches=2, update_epochs=1,
+                         total_timesteps=4096, wandb_mode="disabled", score_window_episodes=2,
+                         plateau_window_steps=256, plateau_min_improvement=100.0, stop_on_plateau=True,
+                         run_name="plateau"))
+    assert summary["plateau_step"] is not None and summary["global_step"] < 4096  # stopped there
+    assert summary["interrupted"] is False  # exit code 0, as a finished run
+    assert "curves: " in capsys.readouterr().out  # the summary says where the curves are

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from memento_env import MementoBuffer, sha256_file
 from pnn import load_checkpoint
@@ -143,6 +144,16 @@ def test_every_checkpoint_and_buffer_lineage_agrees_with_pipeline_json(interrupt
         scores = record["selections"][f"c{k - 1}"]["best_scores"]
         assert scores[chosen] == max(scores.values())
         assert scores[chosen] == load_checkpoint(out / "runs" / chosen / "best.pt")["train_state"]["best_score"]
+
+
+def test_memento_pnn_columns_keep_their_parents_columns_bit_identical(interrupted_then_finished):
+    out, record = interrupted_then_finished["out"], interrupted_then_finished["after_second"]
+    for k in (2, 3):  # column k trained; columns 1..k-1 frozen: bitwise the parent checkpoint's
+        parent = load_checkpoint(out / f"runs/{record['selections'][f'c{k - 1}']['chosen']}/best.pt")["model"]
+        child = load_checkpoint(out / f"runs/c{k}_memento_pnn_s1/latest.pt")["model"]
+        assert child["architecture"]["num_columns"] == parent["architecture"]["num_columns"] + 1 == k
+        frozen = parent["state_dict"]  # all of the parent's columns
+        assert frozen and all(torch.equal(child["state_dict"][n], t) for n, t in frozen.items())
 
 
 def test_report_writes_the_tables_and_figures(interrupted_then_finished):

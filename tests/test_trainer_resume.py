@@ -93,7 +93,7 @@ def test_resume_with_a_larger_budget_continues_to_it(uninterrupted, capsys):
     assert_reproduces(short["run_dir"], uninterrupted, 192)
     assert load_checkpoint(latest)["args"]["total_timesteps"] == 192
     assert json.loads((Path(short["run_dir"]) / "args.json").read_text())["total_timesteps"] == 192
-    last = capsys.readouterr().out.strip().splitlines()[-1]
+    last = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("done:", "interrupted:"))][-1]
     assert "this session 64 agent steps" in last and "run total 192 of 192 agent steps" in last, last
 
 

@@ -2,9 +2,9 @@
 
 Thesis Sec. 5.2: "a task discrimination method is needed in order to know, at what time / environment state which
 column of the PNN model must be active"; Sec. 4.2.3 and App. D suggest that a linear learner could separate the
-contexts. Three selectors, each used per step by evaluate_memento_buffer.py (`--policy column|score|learned`):
+contexts. Besides the evaluator's default of one fixed column (`--policy column --column K`), two selectors, each
+used per step by evaluate_memento_buffer.py (`--policy score|learned`):
 
-- `FixedColumn`: one column for the whole game (the evaluator's default, `--column K`).
 - `ScoreSelector`: start with column 1; move to column k+1 once the game score reaches the boundary of context k,
   a quantile (`--switch-quantile`, default the median) of the game scores of buffer k's states, the states column
   k+1 was trained from; never switch back within a game.
@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import tyro
 
-from memento_env import MementoBuffer, atomic_write, make_vector_env, sha256_file
+from memento_env import MementoBuffer, atomic_write, env_info_for, make_vector_env, sha256_file
 from pnn import PNN, load_checkpoint
 
 SELECTOR_FORMAT = "memento-pnn column selector v1"
@@ -44,19 +44,6 @@ class SelectorError(ValueError):
 
 
 # ----- the selectors: per env slot, which column acts -----------------------------------------------------------
-class FixedColumn:
-    """`--policy column`: column `column` (0-based) acts at every step."""
-
-    def __init__(self, column: int, num_slots: int):
-        self.active = np.full(num_slots, column, np.int64)
-
-    def begin(self, slots) -> None:
-        pass
-
-    def choose(self, features: torch.Tensor | None, game_scores: np.ndarray, active_slots: np.ndarray) -> np.ndarray:
-        return self.active
-
-
 class ScoreSelector:
     """Column k+1 once the game score reaches context k's boundary; never back within a game."""
 
@@ -261,13 +248,9 @@ def train_selector(args: Args) -> dict:
         raise SelectorError(f"{args.checkpoint}: has 1 column, expected >= 2 (nothing to select)")
     buffers = resolve_context_buffers(args.checkpoint, ckpt, list(args.buffers))
     env_info = ckpt["env"]
-    p = env_info.get("preprocessing") or {}
-    env_kwargs = {"episodic_life": False, "clip_rewards": False, "max_episode_frames": args.max_episode_frames}
-    if env_info["env_id"].startswith("MinAtar/"):
-        env_kwargs.update(sticky_action_prob=p.get("sticky_action_prob", 0.1),
-                          difficulty_ramping=p.get("difficulty_ramping", True))
-    else:
-        env_kwargs.update(noop_max=p.get("noop_max", 30), frame_skip=p.get("frame_skip", 4))
+    _, backend_kwargs = env_info_for(env_info["env_id"], env_info.get("preprocessing"))  # as the checkpoint trained
+    env_kwargs = {"episodic_life": False, "clip_rewards": False, "max_episode_frames": args.max_episode_frames,
+                  **backend_kwargs}
     xs, ys, held = [], [], []
     rng = np.random.default_rng(args.seed)
     for k in range(num_columns):  # context k+1: column k+1 from game starts (k = 0) or from buffer k's states

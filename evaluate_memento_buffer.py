@@ -393,7 +393,8 @@ class EnvGroup:
                 self.acting = acting.copy()
                 self.column_steps[np.flatnonzero(active), acting[active]] += 1
                 logits = all_logits[torch.from_numpy(acting), torch.arange(self.n)]
-        for k in np.flatnonzero(active & (self.episode < self.video_episodes)):  # what the acting column sees
+        filmed = np.flatnonzero(active & (self.episode < self.video_episodes)) if self.video_episodes else ()
+        for k in filmed:  # what the acting column sees
             acting_column = column % model.num_columns if self.selector is None else int(self.acting[k])
             self.frames[k].append(videos.annotate(videos.render_observation(self.obs[k]), acting_column + 1,
                                                   float(self.start_score[k] + self.ret[k])))
@@ -410,7 +411,8 @@ class EnvGroup:
         active = self.active
         self.steps[active] += 1
         self.ret[active] += rewards[active]
-        self.last_reward_step[active & (rewards != 0)] = self.steps[active & (rewards != 0)]
+        rewarded = active & (rewards != 0)
+        self.last_reward_step[rewarded] = self.steps[rewarded]
         if self.record:
             for k in np.flatnonzero(active):
                 self.traj_actions[k].append(int(self.actions[k]))
@@ -783,15 +785,12 @@ def trained_buffer_sha256(ckpt: dict, column: int, num_columns: int) -> str | No
     """sha256 of the Memento buffer that column `column` (1-based) trained on, from the checkpoint's lineage: the
     newest memento_pnn stage added the last column, the one before it the column before, and so on. None if the
     lineage names no buffer for that column (column 1, or a checkpoint without lineage)."""
-    stages, lineage = [], ckpt.get("lineage")
-    while isinstance(lineage, dict):
-        stages.append(lineage)
-        lineage = lineage.get("parent_lineage")
-    if column == num_columns and stages and stages[0].get("mode") in ("memento", "memento_pnn"):
-        return stages[0].get("memento_buffer_sha256")  # the last column's latest training stage
-    added = [s for s in stages if s.get("mode") == "memento_pnn"]  # newest first: columns K, K-1, ...
-    index = num_columns - column
-    return added[index].get("memento_buffer_sha256") if 0 <= index < len(added) else None
+    newest = ckpt.get("lineage") or {}
+    if column == num_columns and newest.get("mode") in ("memento", "memento_pnn"):
+        return newest.get("memento_buffer_sha256")  # the last column's latest training stage
+    added = column_selector.lineage_buffers(ckpt)  # oldest first: the buffers of columns K - len + 1, ..., K
+    index = len(added) - 1 - (num_columns - column)
+    return added[index]["sha256"] if 0 <= index < len(added) else None
 
 
 def group_sizes(num_envs: int, env_groups: int) -> list[int]:

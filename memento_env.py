@@ -726,16 +726,7 @@ class MementoAtariVectorEnv(VectorEnv):
 
     def restore_states(self, indices: list[int], states: list[dict]) -> np.ndarray:
         """Continue envs `indices` exactly from `states` (bookkeeping included); returns their observations."""
-        indices = [int(i) for i in indices]
-        if len(indices) != len(states):
-            raise EnvError(f"restore_states: {len(indices)} indices but {len(states)} states")
-        for s in states:
-            missing = [k for k in _STATE_KEYS if k not in s]
-            if missing:
-                raise EnvError(f"restore_states: state is missing field '{missing[0]}'")
-            if np.asarray(s["observation"]).shape != self.single_observation_space.shape:
-                raise EnvError(f"restore_states: field 'observation' has shape {np.asarray(s['observation']).shape}"
-                               f", expected {self.single_observation_space.shape}")
+        indices = check_states(indices, states, self.single_observation_space.shape)
         by_index = dict(zip(indices, states))
         self._per_worker("restore", indices, lambda idx: (idx, [by_index[i] for i in idx]))
         self._stepped = True
@@ -776,6 +767,21 @@ _STATE_KEYS = ("ale_state", "observation", "lives", "game_score", "episode_retur
                "agent_step", "frame")
 
 
+def check_states(indices: list[int], states: list[dict], obs_shape: tuple) -> list[int]:
+    """One-line errors for states restore_states cannot take (either backend); returns the indices as ints."""
+    indices = [int(i) for i in indices]
+    if len(indices) != len(states):
+        raise EnvError(f"restore_states: {len(indices)} indices but {len(states)} states")
+    for s in states:
+        missing = [k for k in _STATE_KEYS if k not in s]
+        if missing:
+            raise EnvError(f"restore_states: state is missing field '{missing[0]}'")
+        if np.asarray(s["observation"]).shape != tuple(obs_shape):
+            raise EnvError(f"restore_states: field 'observation' has shape {np.asarray(s['observation']).shape}"
+                           f", expected {tuple(obs_shape)}")
+    return indices
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # MinAtar (Young & Tian 2019): the second game backend, in-process
 # ----------------------------------------------------------------------------------------------------------------
@@ -787,6 +793,7 @@ class MinAtarSpec:
     game: str  # minatar module name, e.g. "space_invaders"
     channels: int
     minimal_action_set: bool  # -v1: the game's minimal action set; -v0: all 6 actions (as minatar.gym)
+    actions: tuple[int, ...]  # minatar action index of each agent action
     action_meanings: tuple[str, ...]
 
     @property
@@ -820,7 +827,7 @@ def minatar_spec(env_id: str) -> MinAtarSpec:
     names = ("NOOP", "LEFT", "UP", "RIGHT", "DOWN", "FIRE")  # minatar's action_map n, l, u, r, d, f
     actions = _minatar_environment()(game).minimal_action_set() if minimal else list(range(6))
     return MinAtarSpec(env_id=env_id, game=game, channels=channels, minimal_action_set=minimal,
-                       action_meanings=tuple(names[a] for a in actions))
+                       actions=tuple(int(a) for a in actions), action_meanings=tuple(names[a] for a in actions))
 
 
 def minatar_env_info(spec: MinAtarSpec, sticky_action_prob: float = 0.1, difficulty_ramping: bool = True) -> dict:
@@ -953,9 +960,7 @@ class MinAtarVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.memento_buffer = load_buffer_for(memento_buffer, self.env_info)
-        actions = _minatar_environment()(self.spec_minatar.game).minimal_action_set() \
-            if self.spec_minatar.minimal_action_set else list(range(6))
-        self._actions = np.asarray(actions, np.int64)
+        self._actions = np.asarray(self.spec_minatar.actions, np.int64)
         self._obs = np.zeros((self.num_envs, *shape), np.uint8)
         n = self.num_envs
         self._episode_return, self._start_game_score = np.zeros(n), np.zeros(n)
@@ -1050,16 +1055,8 @@ class MinAtarVectorEnv(VectorEnv):
         return out
 
     def restore_states(self, indices: list[int], states: list[dict]) -> np.ndarray:
-        indices = [int(i) for i in indices]
-        if len(indices) != len(states):
-            raise EnvError(f"restore_states: {len(indices)} indices but {len(states)} states")
+        indices = check_states(indices, states, self.single_observation_space.shape)
         for i, s in zip(indices, states):
-            missing = [k for k in _STATE_KEYS if k not in s]
-            if missing:
-                raise EnvError(f"restore_states: state is missing field '{missing[0]}'")
-            if np.asarray(s["observation"]).shape != self.single_observation_space.shape:
-                raise EnvError(f"restore_states: field 'observation' has shape {np.asarray(s['observation']).shape}"
-                               f", expected {self.single_observation_space.shape}")
             minatar_restore(self.games[i], s["ale_state"])
             self._obs[i] = s["observation"]
             self._episode_return[i], self._start_game_score[i] = s["episode_return"], s["start_game_score"]
@@ -1460,7 +1457,7 @@ def _check_minatar_fidelity(env_id: str, states: list[dict], num_steps: int, see
     b.seed(seed + 1)
     for _ in range(97):  # b gets a different history than the fresh a
         b.act(int(rng.integers(6)))
-    actions = a.minimal_action_set() if spec.minimal_action_set else list(range(6))
+    actions = spec.actions
     for k in pick:
         s = states[int(k)]
         try:

@@ -70,11 +70,18 @@ def freeway(tmp_path_factory):
     return work, buffer1, two_column_checkpoint(work / "freeway_c2.pt", FREEWAY, buffer1)
 
 
-def test_learned_selector_separates_two_clearly_different_contexts(freeway):
-    work, buffer1, ckpt = freeway
+@pytest.fixture(scope="module")
+def freeway_selector(freeway):
+    """The probe of the Freeway checkpoint, trained once by column_selector.py's own entry point."""
+    work, _, ckpt = freeway
     args = cs.Args(checkpoint=str(ckpt), output=str(work / "selector.pt"), episodes_per_context=12,
                    max_steps_per_episode=15, num_envs=4, epochs=300, max_episode_frames=15)
-    provenance = cs.train_selector(args)
+    return cs.train_selector(args), work / "selector.pt"
+
+
+def test_learned_selector_separates_two_clearly_different_contexts(freeway, freeway_selector):
+    work, buffer1, ckpt = freeway
+    provenance, _ = freeway_selector
     assert provenance["held_out_balanced_accuracy"] >= 0.9
     assert provenance["shuffled_label_control_accuracy"] <= 0.75  # the labels, not the probe's capacity
     assert provenance["buffers"][0]["sha256"] == me.sha256_file(buffer1)
@@ -105,12 +112,10 @@ def test_whole_game_play_with_the_score_selector(tmp_path):
     assert switched >= 1  # a random Breakout agent scores 1 in some of 8 games
 
 
-def test_bad_selector_inputs_are_one_line_errors(freeway, tmp_path):
+def test_bad_selector_inputs_are_one_line_errors(freeway, freeway_selector, tmp_path):
     work, buffer1, ckpt = freeway
     other = two_column_checkpoint(tmp_path / "other.pt", FREEWAY, buffer1, seed=1)  # other weights, other sha256
-    selector = work / "selector.pt"
-    if not selector.exists():
-        pytest.skip("needs the selector of test_learned_selector_separates_two_clearly_different_contexts")
+    _, selector = freeway_selector
     out = str(tmp_path / "o.npz")
     cases = {  # each refused before any episode (--num-episodes 2 bounds a regression)
         "names another checkpoint": ["--checkpoint", str(other), "--policy", "learned", "--selector",

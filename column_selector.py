@@ -94,7 +94,7 @@ def lineage_buffers(ckpt: dict) -> list[dict]:
     memento_pnn stages of its lineage (newest stage = last column)."""
     stages, lineage = [], ckpt.get("lineage")
     while isinstance(lineage, dict):
-        if lineage.get("mode") == "memento_pnn":
+        if lineage.get("mode") in ("memento_pnn", "stacked"):  # stacked: pnn.stack_checkpoints
             stages.append({"path": lineage.get("memento_buffer"), "sha256": lineage.get("memento_buffer_sha256")})
         lineage = lineage.get("parent_lineage")
     return stages[::-1]
@@ -138,6 +138,18 @@ def score_boundaries(buffers: list[str], quantile: float) -> list[float]:
     return list(np.maximum.accumulate(bounds)) if bounds else []
 
 
+def collection_seed(seed: int, context: int) -> int:
+    """The env seed of the games the probe collects context `context` (0-based) from."""
+    return int(seed) + 1000 * int(context)
+
+
+def collection_seeds(provenance: dict) -> set[int]:
+    """Every seed a probe file's training games came from (files before this field: seed + 1000 k, k < K)."""
+    if "collection_seeds" in provenance:
+        return {int(s) for s in provenance["collection_seeds"]}
+    return {collection_seed(provenance["seed"], k) for k in range(len(provenance.get("buffers", [])) + 1)}
+
+
 def load_probe(path: str | Path, checkpoint_sha256: str) -> dict:
     path = Path(path)
     if not path.is_file():
@@ -178,6 +190,8 @@ class Args:
     """frame cap of the collecting episodes (counted from each start state)"""
     seed: int = 1
     """seed of the games, the exploration and the probe"""
+    torch_threads: int = 1
+    """torch intra-op threads (0: torch's default); 1 beside other stages on a small CPU"""
     epochs: int = 200
     """full-batch Adam epochs of the probe"""
 
@@ -241,6 +255,8 @@ def balanced_accuracy(probe: dict, x: np.ndarray, y: np.ndarray, num_classes: in
 
 
 def train_selector(args: Args) -> dict:
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
     ckpt = load_checkpoint(args.checkpoint)
     model = PNN.from_checkpoint(ckpt).eval()
     num_columns = model.num_columns
@@ -255,7 +271,7 @@ def train_selector(args: Args) -> dict:
     rng = np.random.default_rng(args.seed)
     for k in range(num_columns):  # context k+1: column k+1 from game starts (k = 0) or from buffer k's states
         x, episodes = collect(model, env_info["env_id"], env_kwargs, k, None if k == 0 else buffers[k - 1], args,
-                              args.seed + 1000 * k)
+                              collection_seed(args.seed, k))
         held_out = rng.permutation(args.episodes_per_context)[:max(1, round(args.held_out_fraction *
                                                                               args.episodes_per_context))]
         xs.append(x), ys.append(np.full(len(x), k)), held.append(np.isin(episodes, held_out))
@@ -272,6 +288,7 @@ def train_selector(args: Args) -> dict:
         "held_out_balanced_accuracy": accuracy, "shuffled_label_control_accuracy": control,
         "chance": 1.0 / num_columns, "samples_per_context": [int((y == k).sum()) for k in range(num_columns)],
         "episodes_per_context": args.episodes_per_context, "seed": args.seed,
+        "collection_seeds": [collection_seed(args.seed, k) for k in range(num_columns)],
         "created_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     payload = {"format": SELECTOR_FORMAT, "num_columns": num_columns, "feature_dim": int(x.shape[1]), **probe,

@@ -24,10 +24,12 @@ continue from; a reward on the very last step counts for the episode's score but
 Episode accounting and sharding (why a merged buffer equals the unsharded one). Every episode has a global
 index e = 0..num_episodes-1, and everything that shapes its trajectory is a function of (seed, e) alone, never of
 the env slot it happens to run on or of which other episodes run beside it:
-  - its start state is the state after the (e+1)-th real reset of a one-game "start-state stream" (an in-process
-    memento_env vector env built with --seed, and with --memento-buffer when given): a fresh game with its seeded
-    no-ops/FIRE, or a uniformly sampled state of the earlier buffer with memento_env's own Memento-reset
-    bookkeeping. The evaluator restores it into whichever env slot is free (`restore_states`);
+  - its start state comes from a one-game, in-process memento_env vector env (with --memento-buffer when given)
+    reset with a seed drawn from (seed, e): a fresh game with that stream's no-ops/FIRE, or a uniformly sampled
+    state of the earlier buffer with memento_env's own Memento-reset bookkeeping. The state carries the game's
+    random stream for the rest of the episode (MinAtar: spawns and sticky actions), also from (seed, e), never a
+    stored one: every episode is an independent game. The evaluator restores it into whichever env slot is free
+    (`restore_states`);
   - its exploration noise (epsilon draws, random actions, --sample draws) comes from its own generator, seeded
     from (seed, e);
   - the policy is evaluated on every slot of an env group at each step (idle slots included), so the inference
@@ -73,6 +75,7 @@ import numpy as np
 import torch
 import tyro
 
+import cli
 import column_selector
 import memento_env
 import videos
@@ -98,7 +101,7 @@ class Args:
     checkpoint: str | None = None
     """checkpoint (.pt) written by ppo_pnn_memento.py; its "env" entry names the game"""
     column: int | None = None
-    """PNN column to evaluate, numbered from 1 (default: the checkpoint's last column)"""
+    """PNN column to evaluate, numbered from 1"""
     num_episodes: int = 1000
     """episodes to play = Memento states to record (Sec. 3.3.1: at least 1000 for a diverse start distribution)"""
     epsilon: float = 0.001
@@ -114,7 +117,8 @@ class Args:
     """split the games into this many vector envs that step concurrently, so the forward pass of one group
     overlaps the emulation of the others (1: step and infer in turn)"""
     seed: int = 1
-    """seed of the episodes' start states and exploration noise (episode e depends on (seed, e) only)"""
+    """seed of the games: episode e's start state, its game randomness (MinAtar: spawns, sticky actions) and its
+    exploration come from (seed, e) only; whole-game test games need a seed no buffer or probe was made with"""
     max_episode_frames: int = 108_000
     """frame cap per episode in emulator frames (108,000 = 30 min of play); the episode is truncated there"""
     memento_buffer: str | None = None
@@ -130,7 +134,7 @@ class Args:
     switch_quantile: float = 0.5
     """--policy score: context k ends at this quantile of buffer k's states' game scores"""
     context_buffers: tuple[str, ...] = ()
-    """--policy score: buffers 1..K-1 (default: the paths in the checkpoint's lineage, checked by sha256)"""
+    """--policy score: buffers 1..K-1"""
     selector: str | None = None
     """--policy learned: the probe file written by column_selector.py for this checkpoint"""
     switch_patience: int = 10
@@ -157,7 +161,27 @@ class Args:
     """torch intra-op threads for inference (0: torch's default). 1 is fastest beside the env's worker
     processes on a small CPU: several OpenMP threads on busy cores spin and slow every forward pass down"""
     progress_interval_s: float | None = None
-    """seconds between progress lines on stderr (default: 1 on a terminal, 30 in a log file)"""
+    """seconds between progress lines on stderr"""
+
+
+# --help in sections (cli.py): the first field of each section -> (group, title); what an unset flag does
+HELP_SECTIONS = {"checkpoint": ("input", "What to evaluate"),
+                 "num_episodes": ("episodes", "Episodes and actions (Sec. 3.3.1)"),
+                 "memento_buffer": ("start", "Start states (Sec. 4.2.2)"),
+                 "policy": ("whole", "Whole games with a K-column agent (column_selector.py) and videos"),
+                 "output": ("output", "Output, scale-out and hardware")}
+HELP_UNSET = {"checkpoint": "required, unless --merge", "column": "the checkpoint's last column",
+              "memento_buffer": "none: fresh game starts", "context_buffers": "the checkpoint's lineage, by sha256",
+              "selector": "none", "output": "required", "progress_interval_s": "1 on a terminal, 30 in a log file"}
+METAVARS = {"checkpoint": "PATH", "column": "INT", "memento_buffer": "PATH", "selector": "PATH", "output": "PATH",
+            "progress_interval_s": "SECONDS", "context_buffers": "PATH [PATH ...]", "merge": "PATH [PATH ...]"}
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """The command line as Args, --help grouped in HELP_SECTIONS (the flags stay flat)."""
+    parsed = tyro.cli(cli.sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS), args=argv,
+                      description=__doc__.split("\n\n")[0])
+    return Args(**cli.flatten(parsed))
 
 
 # ----- small helpers ------------------------------------------------------------------------------------------
@@ -212,24 +236,27 @@ def resolve_device(device: str) -> torch.device:
     return dev
 
 
-# ----- start states: one deterministic stream, indexed by the global episode number -----------------------------
+# ----- start states: each episode its own game, from its own random stream --------------------------------------
+def episode_game_seed(seed: int, episode: int) -> int:
+    # the game stream of episode e (its start state, and for MinAtar its spawns and sticky actions): from (seed, e)
+    # alone, a sibling of the exploration stream of episode_rng
+    ss = np.random.SeedSequence(entropy=int(seed), spawn_key=(int(episode), 1))
+    return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
 class StartStates:
-    """Episode e starts in the state reached after the (e+1)-th real reset of env 0 of a one-game, in-process
-    memento_env vector env built with `seed` (and the earlier buffer, if any). Real resets are memento_env's
-    own: a fresh game with seeded no-ops and FIRE, or a Memento reset (uniformly sampled buffer state, episode
-    return 0, start score = the state's score). Episodes must be requested in increasing order; skipped episodes
-    (other shards') still advance the stream, so every shard sees the same state for the same e."""
+    """Episode e starts in the state a one-game, in-process memento_env vector env reaches after
+    `reset(seed=episode_game_seed(seed, e))`: a fresh game with that stream's no-ops and FIRE, or a Memento reset
+    (a buffer state sampled by that stream; memento_env gives it a fresh future from the same stream, never the
+    stored RNG). So every episode is its own game, whatever --num-envs, shard or order: MinAtar games played one
+    after another on one env would replay shifted copies of one random stream."""
 
     def __init__(self, env_id: str, seed: int, memento_buffer: str | None, env_kwargs: dict):
+        self.seed = seed
         self.env = make_vector_env(env_id, 1, seed, memento_buffer=memento_buffer, num_workers=0, **env_kwargs)
-        self.next_episode = 0
 
     def get(self, episode: int) -> dict:
-        if episode < self.next_episode:
-            raise RuntimeError(f"start states requested out of order: {episode} after {self.next_episode - 1}")
-        while self.next_episode <= episode:
-            self.env.reset()
-            self.next_episode += 1
+        self.env.reset(seed=episode_game_seed(self.seed, episode))
         return self.env.clone_states([0])[0]
 
     def close(self) -> None:
@@ -720,7 +747,9 @@ def prepare(args: Args) -> Setup:
     if args.policy != "column":  # whole games from the real start; the selector picks the acting column
         make_selector, selection = whole_game_selector(args, ckpt_path, ckpt, num_columns)
         trained_on = None
-    elif column >= 2 and args.memento_buffer is None and not args.from_reset:
+    elif (column >= 2 and args.memento_buffer is None and not args.from_reset
+          and not (column == num_columns and (ckpt.get("lineage") or {}).get("mode") == "pnn_normal")):
+        # (a pnn_normal column, the capacity control, was trained on the normal game: game starts are its states)
         raise EvaluatorError(f"{ckpt_path}: column {column} was trained from Memento states; pass the buffer it was "
                              f"trained on as --memento-buffer (Sec. 4.2.2), or --from-reset to play it from game starts")
 
@@ -766,6 +795,7 @@ def whole_game_selector(args: Args, ckpt_path: Path, ckpt: dict, num_columns: in
         if not 0.0 <= args.switch_quantile <= 1.0:
             raise EvaluatorError(f"--switch-quantile is {args.switch_quantile}, expected a value in [0, 1]")
         buffers = column_selector.resolve_context_buffers(ckpt_path, ckpt, list(args.context_buffers))
+        check_disjoint_seed(args.seed, buffer_seeds(buffers), "the stage-2 seed of its context buffers")
         bounds = column_selector.score_boundaries(buffers, args.switch_quantile)
         return (lambda n: column_selector.ScoreSelector(bounds, n)), {
             "column_policy": "score", "switch_quantile": args.switch_quantile, "switch_scores": bounds,
@@ -773,12 +803,37 @@ def whole_game_selector(args: Args, ckpt_path: Path, ckpt: dict, num_columns: in
     if not args.selector:
         raise EvaluatorError("--policy learned needs --selector, a probe file written by column_selector.py")
     probe = column_selector.load_probe(args.selector, sha256_file(ckpt_path))
+    buffers = [b["path"] for b in probe["provenance"]["buffers"] if Path(b["path"]).is_file()]
+    check_disjoint_seed(args.seed, buffer_seeds(buffers), "the stage-2 seed of the probe's buffers")
+    check_disjoint_seed(args.seed, column_selector.collection_seeds(probe["provenance"]),
+                        f"a seed {args.selector} collected its training games with")
     if int(probe["num_columns"]) != num_columns:
         raise EvaluatorError(f"{args.selector}: field 'num_columns' is {probe['num_columns']}, expected {num_columns}")
     return (lambda n: column_selector.LearnedSelector(probe, args.switch_patience, n)), {
         "column_policy": "learned", "selector": str(Path(args.selector).resolve()),
         "selector_sha256": sha256_file(args.selector), "switch_patience": args.switch_patience,
         "selector_held_out_accuracy": probe["provenance"]["held_out_balanced_accuracy"]}
+
+
+def buffer_seeds(buffers: list[str]) -> set[int]:
+    """The evaluator seeds that made these buffers (and the buffers they started from): their games' streams."""
+    seeds: set[int] = set()
+    for path in buffers:
+        prov = MementoBuffer.load(path).metadata.get("provenance") or {}
+        if prov.get("seed") is not None:
+            seeds.add(int(prov["seed"]))
+        source = prov.get("source_buffer")
+        if source and Path(source).is_file() and Path(source).resolve() != Path(path).resolve():
+            seeds |= buffer_seeds([source])
+    return seeds
+
+
+def check_disjoint_seed(seed: int, used: set[int], what: str) -> None:
+    # whole-game test games must not replay the games the agent's buffers or probe were made from
+    if int(seed) in used:
+        free = next(s for s in range(max(used) + 1, max(used) + 10**6) if s not in used)
+        raise EvaluatorError(f"--seed {seed}: is {what} (seeds {sorted(used)}), expected a disjoint seed for whole-game "
+                             f"test games, e.g. --seed {free}")
 
 
 def trained_buffer_sha256(ckpt: dict, column: int, num_columns: int) -> str | None:
@@ -932,7 +987,7 @@ def _on_signal(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
+    args = parse_args(argv)
     try:
         if args.merge:
             path, summary = merge_buffers(list(args.merge), args.output)

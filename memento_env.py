@@ -354,7 +354,8 @@ class _Block:
         self._fill(i, frame)
 
     def _memento_reset(self, i: int, g: _Game) -> None:
-        """Memento reset (Sec. 3.2.2): restore a uniformly sampled buffer state; no no-ops, no FIRE."""
+        """Memento reset (Sec. 3.2.2): restore a uniformly sampled buffer state; no no-ops, no FIRE. The restored
+        ALE RNG drives only sticky actions, which v4 turns off: the future depends on the agent's actions alone."""
         m = self.memento
         k = int(g.memento_rng.integers(len(m["lives"])))
         g.ale.restoreState(ale_py.ALEState(self.m_states[k, : m["lengths"][k]].tobytes()))
@@ -969,17 +970,22 @@ class MinAtarVectorEnv(VectorEnv):
         self._stepped = False
 
     def _seed_games(self, seed: int) -> None:
-        # per-env streams from (seed, env index): the game's RandomState (sticky actions and spawns share it, as
-        # after minatar's seed()) and the Memento start-state sampling
+        # per-env streams from (seed, env index): the seeds of each episode's game RandomState (sticky actions and
+        # spawns share it, as after minatar's seed()) and the Memento start-state sampling
         Environment = _minatar_environment()
-        self.games, self._memento_rngs = [], []
+        self.games, self._game_rngs, self._memento_rngs = [], [], []
         for i in range(self.num_envs):
             ss_game, ss_mem = np.random.SeedSequence([int(seed), i]).spawn(2)
-            game = Environment(self.spec_minatar.game, sticky_action_prob=self.sticky_action_prob,
-                               difficulty_ramping=self.difficulty_ramping)
-            game.seed(int(ss_game.generate_state(1)[0]) % (2**31 - 1))
-            self.games.append(game)
+            self.games.append(Environment(self.spec_minatar.game, sticky_action_prob=self.sticky_action_prob,
+                                          difficulty_ramping=self.difficulty_ramping))
+            self._game_rngs.append(np.random.Generator(np.random.PCG64(ss_game)))
             self._memento_rngs.append(np.random.Generator(np.random.PCG64(ss_mem)))
+
+    def _fresh_future(self, i: int) -> None:
+        """A new random stream for the episode starting on env i. MinAtar's reset draws (almost) nothing from the
+        game's RandomState, so without this consecutive games replay shifted copies of one stream, and every
+        restore of a stored state (which carries its RandomState) would replay that state's one fixed future."""
+        self.games[i].seed(int(self._game_rngs[i].integers(2**31 - 1)))
 
     def _write_obs(self, i: int) -> None:
         self._obs[i] = self.games[i].state().transpose(2, 0, 1)  # (10, 10, C) bool -> (C, 10, 10) uint8
@@ -988,6 +994,7 @@ class MinAtarVectorEnv(VectorEnv):
         game = self.games[i]
         self._episode_return[i] = 0.0
         if self.memento_buffer is None:
+            self._fresh_future(i)
             game.reset()
             self._start_game_score[i] = self._agent_step[i] = self._frame[i] = self._start_frame[i] = 0
             self._write_obs(i)
@@ -995,6 +1002,7 @@ class MinAtarVectorEnv(VectorEnv):
         buf = self.memento_buffer  # Memento reset (Sec. 3.2.2): a uniformly sampled buffer state
         k = int(self._memento_rngs[i].integers(len(buf)))
         minatar_restore(game, buf.ale_states[k])
+        self._fresh_future(i)  # the state's game, a future of its own (the stored RNG is for the fidelity check)
         self._obs[i] = buf.observations[k]
         self._start_game_score[i] = buf.game_scores[k]  # score offset kept out of the rewards
         self._agent_step[i] = buf.agent_steps[k]
@@ -1051,7 +1059,8 @@ class MinAtarVectorEnv(VectorEnv):
                 "episode_return": float(self._episode_return[i]),
                 "start_game_score": float(self._start_game_score[i]), "agent_step": int(self._agent_step[i]),
                 "frame": int(self._frame[i]), "start_frame": int(self._start_frame[i]),
-                "rng_state": {"memento": self._memento_rngs[i].bit_generator.state}})
+                "rng_state": {"memento": self._memento_rngs[i].bit_generator.state,
+                              "game": self._game_rngs[i].bit_generator.state}})
         return out
 
     def restore_states(self, indices: list[int], states: list[dict]) -> np.ndarray:
@@ -1064,6 +1073,8 @@ class MinAtarVectorEnv(VectorEnv):
             self._start_frame[i] = s.get("start_frame", 0)
             if "rng_state" in s:
                 self._memento_rngs[i].bit_generator.state = s["rng_state"]["memento"]
+                if "game" in s["rng_state"]:  # states cloned before per-episode streams have none
+                    self._game_rngs[i].bit_generator.state = s["rng_state"]["game"]
         self._stepped = True
         return self._obs[indices].copy()
 

@@ -1,4 +1,5 @@
-"""pipeline.py — the whole Memento-PNN protocol of Sec. 3.3.1 for one game, as one command.
+"""pipeline.py — the whole Memento-PNN protocol of Sec. 3.3.1 for one game, as one command, with the controls and
+the whole-game test that make its comparison sound.
 
     python pipeline.py --env-id AsterixNoFrameskip-v4 --contexts 3 --base-seeds 1 2 3 --seeds 1 2 3 --baselines \
         --out runs/asterix_pipeline
@@ -6,23 +7,35 @@
 It runs the stage scripts as subprocesses (with this interpreter), each with cwd = the pipeline folder, so that
 every path in their command lines, checkpoints and buffers is relative to that folder:
     context 1   c1_base_s<seed>           ppo_pnn_memento.py --stop-on-plateau      (one per --base-seeds)
-                c1_eval                   evaluate_memento_buffer.py on the best base seed's best.pt
+                c1_select_s<seed>         select_checkpoint.py: best.pt, latest.pt and the run's candidates/ played
+                                          for --select-episodes games (--select-seed) -> selections/c1_base_s<seed>.json
+                c1_eval                   evaluate_memento_buffer.py (--buffer-seed) on the chosen checkpoint C
                                           -> buffers/c1_buffer.npz
     context k   ck_memento_pnn_s<seed>    --init-checkpoint C --memento-buffer buffers/c<k-1>_buffer.npz
       (k >= 2)  ck_memento_s<seed>        ... --no-add-column                                (--baselines)
-                ck_base_final_s<seed>     --init-checkpoint C (no buffer)                    (--baselines)
+                ck_base_final_s<seed>     --init-checkpoint C (no buffer; Adam and beta continue)  (--baselines)
+                ck_pnn_normal_s<seed>     --init-checkpoint C --add-column (a new column on the normal game: the
+                                          capacity/plasticity control)                        (--baselines)
                 ck_eval                   the best ck_memento_pnn seed's best.pt, episodes started from
                                           buffers/c<k-1>_buffer.npz (Sec. 4.2.2) -> buffers/ck_buffer.npz
-where C is the best.pt of the best seed of context k-1's chain (base for k = 2, Memento-PNN after that).
-"Best seed" = the highest train_state["best_score"] (best smoothed game score) in its best.pt, ties to the
-earlier seed in the list (Sec. 4.2.1: the checkpoint is taken from the best of 3-5 base agents).
+    whole games wg_<agent>[_s<seed>]      (--whole-games N > 0, contexts >= 2) every context-2 agent's final
+                                          checkpoint (latest.pt) plays N whole games from the real start with
+                                          --whole-game-seed, disjoint from every stage-2, selection and probe seed:
+                                          base_checkpoint (C), base_final, memento, pnn_normal (its new column),
+                                          memento_score (stack_memento_score_s<seed>: C's column, then the Memento
+                                          agent's, by the score selector), memento_pnn_score, memento_pnn_learned
+                                          (probe_s<seed>: column_selector.py) -> whole_games/<agent>_s<seed>.npz,
+                                          collected into whole_games.json
+C for context 2 is the candidate checkpoint with the highest mean over the independent selection games, over all base
+seeds (ties: the earlier seed); for k >= 3 it is the best.pt of the best ck-1 Memento-PNN seed (highest best_score).
 
 Trainer runs land in <out>/runs/<stage name>/ (the trainer writes runs/<run_name> relative to its cwd), buffers
 in <out>/buffers/, each stage's output in <out>/logs/<stage name>.log, and <out>/pipeline.json records every
 stage: its command line, status (pending/running/done/failed), starts, wall seconds, the sha256 of its inputs
-and outputs. Rerunning the same command continues: done stages whose files still match are skipped, an
-interrupted training run is resumed (--resume <run>/latest.pt), an interrupted evaluation restarts. Ctrl-C
-forwards one SIGINT to each running stage (they finish cleanly and write what they have) and exits 130.
+and outputs, and the code (git commit, dirty tree, each script's sha256) it ran with. Rerunning the same command
+continues: done stages whose files still match are skipped, an interrupted training run is resumed (--resume
+<run>/latest.pt) unless its input files changed, an interrupted evaluation restarts. Ctrl-C forwards one SIGINT to
+each running stage (they finish cleanly and write what they have) and exits 130.
 """
 
 from __future__ import annotations
@@ -42,13 +55,23 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import tyro
 
 ROOT = Path(__file__).resolve().parent
 TRAINER = ROOT / "ppo_pnn_memento.py"
 EVALUATOR = ROOT / "evaluate_memento_buffer.py"
+SELECTOR = ROOT / "select_checkpoint.py"
+PROBE = ROOT / "column_selector.py"
+PNN_TOOL = ROOT / "pnn.py"
 REPORT = ROOT / "report.py"
 FORMAT_VERSION = 1
+# the code a stage runs: pipeline.json records each file's sha256 (with the git commit) beside its results
+CODE_FILES = ("pipeline.py", "ppo_pnn_memento.py", "evaluate_memento_buffer.py", "select_checkpoint.py",
+              "column_selector.py", "memento_env.py", "pnn.py", "stats.py", "report.py")
+# the agents of the whole-game test, in table order (report.py's names)
+WHOLE_GAME_AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "memento_pnn_score",
+                     "memento_pnn_learned")
 # the files of a finished stage whose sha256 pipeline.json records (the next stages read them)
 TRAIN_OUTPUTS = ("best.pt", "latest.pt", "metrics.jsonl", "args.json")
 
@@ -70,16 +93,33 @@ class Args:
     eval_episodes: int = 1000
     """episodes of each stage-2 evaluation = states in its Memento buffer (Sec. 3.3.1: at least 1000)"""
     baselines: bool = False
-    """also train the continued base ("base final") and the single-column Memento agent of Table 4.4 in every
-    context k >= 2, from the same checkpoint as the Memento-PNN column"""
+    """also train the controls in every context k >= 2, from the same checkpoint as the Memento-PNN column: the
+    continued base ("base final"), the single-column Memento agent (Table 4.4) and a new column on the normal game
+    (pnn_normal: the capacity/plasticity control)"""
+    buffer_seed: int = 1
+    """evaluator seed of every stage-2 buffer (each game of it has its own stream from (seed, game))"""
+    select_episodes: int = 100
+    """games per candidate checkpoint of each base seed in its selection (select_checkpoint.py)"""
+    select_seed: int = 100
+    """seed of the selection games"""
+    whole_games: int = 200
+    """whole games from the real start per agent and seed after context 2 (0: no whole-game stages)"""
+    whole_game_seed: int = 1000
+    """seed of the whole-game test games: must differ from every stage-2, selection and probe seed"""
+    probe_seed: int = 500
+    """column_selector.py --seed of the learned selectors (its games use seeds probe_seed + 1000 k)"""
     train_args: str = ""
     """flags appended to every training command (shell syntax), e.g. '--num-envs 8 --wandb-mode disabled'"""
     eval_args: str = ""
     """flags appended to every evaluation command (shell syntax), e.g. '--num-envs 16'"""
+    probe_args: str = ""
+    """flags appended to every column_selector.py command (the learned selector's probe), e.g.
+    '--episodes-per-context 16'"""
     out: str | None = None
     """the pipeline folder (default: runs/<env>__pipeline__<unix time>); rerun with the same --out to continue"""
     parallel: int = 1
-    """run up to this many independent stages at once (the base seeds; the seeds and agents of a context)"""
+    """run up to this many independent stages at once (the base seeds; the seeds and agents of a context); each
+    stage then gets --torch-threads max(1, cpus // parallel) unless its --train-args / --eval-args set it"""
     dry_run: bool = False
     """print every stage's command (with its cwd) and run nothing; where a command depends on a best-seed choice
     not made yet, it shows the path of that context's first seed (and says so)"""
@@ -90,9 +130,9 @@ class Args:
 @dataclass(frozen=True)
 class Stage:
     name: str
-    kind: str  # "train" or "eval"
+    kind: str  # train / select / eval (a stage-2 buffer) / stack / probe / whole_game
     context: int
-    agent: str  # base / memento_pnn / memento / base_final / eval
+    agent: str  # train: base / memento_pnn / memento / base_final / pnn_normal; whole_game: WHOLE_GAME_AGENTS
     seed: int | None
     deps: tuple[str, ...]
 
@@ -117,19 +157,74 @@ def chain_stages(args: Args, context: int) -> tuple[str, ...]:
     return tuple(train_name(context, "memento_pnn", s) for s in args.seeds)
 
 
+def select_name(seed: int) -> str:
+    return f"c1_select_s{seed}"
+
+
+def selection_path(seed: int) -> str:
+    return f"selections/{train_name(1, 'base', seed)}.json"
+
+
+def whole_game_name(agent: str, seed: int | None) -> str:
+    return f"wg_{agent}" + ("" if seed is None else f"_s{seed}")
+
+
+def whole_game_output(agent: str, seed: int | None) -> str:
+    return f"whole_games/{agent}" + ("" if seed is None else f"_s{seed}") + ".npz"
+
+
 def plan_stages(args: Args) -> list[Stage]:
     stages = [Stage(n, "train", 1, "base", s, ()) for n, s in zip(chain_stages(args, 1), args.base_seeds)]
-    stages.append(Stage("c1_eval", "eval", 1, "eval", None, chain_stages(args, 1)))
-    agents = ("memento_pnn", "memento", "base_final") if args.baselines else ("memento_pnn",)
+    stages += [Stage(select_name(s), "select", 1, "base", s, (train_name(1, "base", s),)) for s in args.base_seeds]
+    selects = tuple(select_name(s) for s in args.base_seeds)
+    stages.append(Stage("c1_eval", "eval", 1, "eval", None, selects))
+    agents = ("memento_pnn", "memento", "base_final", "pnn_normal") if args.baselines else ("memento_pnn",)
     for k in range(2, args.contexts + 1):
-        parents = chain_stages(args, k - 1)
+        parents = selects if k == 2 else chain_stages(args, k - 1)
         for agent in agents:
             for s in args.seeds:
-                # base final needs no buffer: it may start as soon as the checkpoint is chosen
-                deps = parents if agent == "base_final" else (*parents, f"c{k - 1}_eval")
+                # base final and pnn_normal need no buffer: they may start as soon as the checkpoint is chosen
+                deps = parents if agent in ("base_final", "pnn_normal") else (*parents, f"c{k - 1}_eval")
                 stages.append(Stage(train_name(k, agent, s), "train", k, agent, s, deps))
         stages.append(Stage(f"c{k}_eval", "eval", k, "eval", None, (*chain_stages(args, k), f"c{k - 1}_eval")))
+    if args.whole_games > 0 and args.contexts >= 2:
+        stages.append(Stage(whole_game_name("base_checkpoint", None), "whole_game", 2, "base_checkpoint", None,
+                            selects))
+        for s in args.seeds:
+            pnn = train_name(2, "memento_pnn", s)
+            if args.baselines:
+                for agent in ("base_final", "memento", "pnn_normal"):
+                    stages.append(Stage(whole_game_name(agent, s), "whole_game", 2, agent, s, (train_name(2, agent, s),)))
+                stack = f"stack_memento_score_s{s}"
+                stages.append(Stage(stack, "stack", 2, "memento_score", s, (*selects, train_name(2, "memento", s))))
+                stages.append(Stage(whole_game_name("memento_score", s), "whole_game", 2, "memento_score", s,
+                                    (stack, "c1_eval")))
+            stages.append(Stage(whole_game_name("memento_pnn_score", s), "whole_game", 2, "memento_pnn_score", s,
+                                (pnn, "c1_eval")))
+            stages.append(Stage(f"probe_s{s}", "probe", 2, "memento_pnn_learned", s, (pnn, "c1_eval")))
+            stages.append(Stage(whole_game_name("memento_pnn_learned", s), "whole_game", 2, "memento_pnn_learned", s,
+                                (f"probe_s{s}",)))
     return stages
+
+
+def code_record() -> dict:
+    """The code this invocation runs: git commit, whether the tree differs from it, each stage script's sha256."""
+    def git(*cmd: str) -> str | None:
+        try:
+            return subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return None
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": git("rev-parse", "HEAD"), "dirty": None if status is None else bool(status),
+            "scripts": {f: sha256(ROOT / f) for f in CODE_FILES if (ROOT / f).is_file()}}
+
+
+def seeds_in_use(args: Args) -> dict[str, int]:
+    """Every evaluation seed of the pipeline by its use; the whole-game seed must be none of the others."""
+    used = {"--buffer-seed": args.buffer_seed, "--select-seed": args.select_seed}
+    for k in range(args.contexts):
+        used[f"--probe-seed (+ {1000 * k}: its context {k + 1} games)"] = args.probe_seed + 1000 * k
+    return used
 
 
 def check_args(args: Args) -> None:
@@ -146,11 +241,25 @@ def check_args(args: Args) -> None:
                         ("--eval-episodes", args.eval_episodes), ("--parallel", args.parallel)):
         if value < 1:
             raise PipelineError(f"{flag} {value}: expected >= 1")
-    for flag in ("train_args", "eval_args"):
+    for flag in ("train_args", "eval_args", "probe_args"):
         try:
             shlex.split(getattr(args, flag))
         except ValueError as e:
             raise PipelineError(f"--{flag.replace('_', '-')} {getattr(args, flag)!r}: not shell syntax ({e})")
+    for flag in ("eval_args", "probe_args"):
+        if "--seed" in shlex.split(getattr(args, flag)):
+            raise PipelineError(f"--{flag.replace('_', '-')} sets --seed: the pipeline sets each evaluation's seed, "
+                                f"expected --buffer-seed, --select-seed, --whole-game-seed or --probe-seed instead")
+    if args.select_episodes < 1 or args.whole_games < 0:
+        raise PipelineError(f"--select-episodes {args.select_episodes} / --whole-games {args.whole_games}: expected "
+                            f">= 1 / >= 0")
+    for what, seed in seeds_in_use(args).items():
+        if seed == args.whole_game_seed:
+            raise PipelineError(f"--whole-game-seed {args.whole_game_seed}: is also {what}, expected a seed disjoint "
+                                f"from every stage-2, selection and probe seed")
+    if args.buffer_seed == args.select_seed:
+        raise PipelineError(f"--select-seed {args.select_seed}: is also --buffer-seed, expected another seed (the "
+                            f"selection games must not be the buffer's)")
 
 
 def default_out(env_id: str) -> str:
@@ -214,7 +323,26 @@ class Pipeline:
         self.record = record or {"format_version": FORMAT_VERSION, "created_at": now(), "stages": {},
                                  "selections": {}}
         self.record["args"] = dataclasses.asdict(args)
-        self.record["wandb_group"] = out.name if self.wandb_flags else None
+        # the group is chosen once and kept: a copied or renamed folder resumes into the same wandb group
+        self.record.setdefault("wandb_group", out.name if self.wandb_flags else None)
+        self.code = code_record()
+        earlier = self.record.get("code")
+        if earlier is not None and not dry_run and (earlier.get("commit"), earlier.get("scripts")) != (
+                self.code["commit"], self.code["scripts"]):
+            changed = sorted(f for f in set(earlier.get("scripts", {})) | set(self.code["scripts"])
+                             if earlier.get("scripts", {}).get(f) != self.code["scripts"].get(f))
+            print(f"note: {out / 'pipeline.json'} ran with other code (commit {str(earlier.get('commit'))[:12]}, now "
+                  f"{str(self.code['commit'])[:12]}; files differ: {', '.join(changed) or 'none'}): done stages are "
+                  f"kept, the stages that run now record the new code", flush=True)
+        self.record.setdefault("code_history", [])
+        if not self.record["code_history"] or self.record["code_history"][-1] != self.code:
+            self.record["code_history"].append(self.code)
+        self.record["code"] = self.code
+        self.record["seeds"] = {"buffer": args.buffer_seed, "select": args.select_seed,
+                                "whole_game": args.whole_game_seed, "probe": args.probe_seed,
+                                "probe_games": [args.probe_seed + 1000 * k for k in range(args.contexts)]}
+        cpus = os.cpu_count() or 1
+        self.threads = max(1, cpus // args.parallel) if args.parallel > 1 else None  # per stage, when several run
         for s in self.stages:
             self.record["stages"].setdefault(s.name, {"status": "pending", "starts": 0, "wall_s": 0.0,
                                                       "attempts": []})
@@ -236,30 +364,75 @@ class Pipeline:
 
     # ---- stage inputs chosen from earlier results
     def best_of(self, context: int) -> str:
-        """The stage of context k's chain whose best.pt has the best smoothed score (ties: the earlier seed)."""
+        """Context 1: the base seed whose selected checkpoint has the highest mean over the independent selection
+        games; k >= 2: the Memento-PNN seed whose best.pt has the best smoothed score (ties: the earlier seed)."""
         names = chain_stages(self.args, context)
-        if not all(self.rec(n)["status"] == "done" for n in names):
+        gate = [select_name(s) for s in self.args.base_seeds] if context == 1 else names
+        if not all(self.rec(n)["status"] == "done" for n in gate):
             if not self.dry_run:
                 raise PipelineError(f"best seed of context {context} asked before its runs finished")
             self.assumed[f"c{context}"] = names[0]
             return names[0]  # dry run: the first seed stands in (documented in --help and the output)
+        if context == 1:
+            chosen = {n: json.loads((self.out / selection_path(s)).read_text())
+                      for n, s in zip(names, self.args.base_seeds)}
+            best = max(names, key=lambda n: (chosen[n]["chosen_mean"], -names.index(n)))
+            self.record["selections"]["c1"] = {
+                "rule": f"highest mean over {self.args.select_episodes} independent epsilon-greedy games (seed "
+                        f"{self.args.select_seed}) of each seed's candidate checkpoints; ties to the earlier seed",
+                "selected": {n: {"checkpoint": c["chosen"], "mean": c["chosen_mean"], "ci95": c["chosen_ci95"],
+                                 "n_games": self.args.select_episodes} for n, c in chosen.items()},
+                "chosen": best, "checkpoint": chosen[best]["chosen"]}
+            return best
         scores = {n: read_train_state(self.out / "runs" / n / "best.pt")["train_state"]["best_score"] for n in names}
         best = max(names, key=lambda n: (scores[n], -names.index(n)))
         self.record["selections"][f"c{context}"] = {"rule": "highest train_state.best_score of best.pt, ties to "
-                                                            "the earlier seed", "best_scores": scores, "chosen": best}
+                                                            "the earlier seed", "best_scores": scores, "chosen": best,
+                                                    "checkpoint": f"runs/{best}/best.pt"}
         return best
 
     def checkpoint_of(self, context: int) -> str:
-        return f"runs/{self.best_of(context)}/best.pt"
+        best = self.best_of(context)
+        if context == 1 and not self.dry_run:
+            return self.record["selections"]["c1"]["checkpoint"]
+        return f"runs/{best}/best.pt"
+
+    def with_threads(self, cmd: list[str], extra: str) -> list[str]:
+        # several stages at once share the cores: each gets its share of torch threads unless the user set them
+        if self.threads is not None and "--torch-threads" not in shlex.split(extra):
+            cmd = cmd + ["--torch-threads", str(self.threads)]
+        return cmd + shlex.split(extra)
 
     def fresh_command(self, stage: Stage) -> list[str]:
         a = self.args
         if stage.kind == "eval":
             cmd = [self.python, str(EVALUATOR), "--checkpoint", self.checkpoint_of(stage.context),
-                   "--num-episodes", str(a.eval_episodes), "--output", buffer_path(stage.context)]
+                   "--num-episodes", str(a.eval_episodes), "--seed", str(a.buffer_seed),
+                   "--output", buffer_path(stage.context)]
             if stage.context >= 2:  # Sec. 4.2.2: column k is evaluated from the states where column k-1 stopped
                 cmd += ["--memento-buffer", buffer_path(stage.context - 1)]
-            return cmd + shlex.split(a.eval_args)
+            return self.with_threads(cmd, a.eval_args)
+        if stage.kind == "select":
+            cmd = [self.python, str(SELECTOR), "--run", f"runs/{train_name(1, 'base', stage.seed)}",
+                   "--episodes", str(a.select_episodes), "--seed", str(a.select_seed),
+                   "--output", selection_path(stage.seed)]
+            given = shlex.split(a.eval_args)  # of the evaluator's flags, the selection takes these two
+            picked = [x for i, f in enumerate(given[:-1]) if f in ("--num-envs", "--torch-threads")
+                      for x in (f, given[i + 1])]
+            return self.with_threads(cmd, shlex.join(picked))
+        if stage.kind == "stack":
+            return [self.python, str(PNN_TOOL), "--stack", self.checkpoint_of(1),
+                    f"runs/{train_name(2, 'memento', stage.seed)}/latest.pt",
+                    "--output", f"whole_games/memento_score_s{stage.seed}.pt"]
+        if stage.kind == "probe":
+            return self.with_threads([self.python, str(PROBE), "--checkpoint",
+                                      f"runs/{train_name(2, 'memento_pnn', stage.seed)}/latest.pt",
+                                      "--output", f"whole_games/probe_s{stage.seed}.pt", "--seed", str(a.probe_seed)],
+                                     a.probe_args)
+        if stage.kind == "whole_game":
+            return self.with_threads([self.python, str(EVALUATOR), *self.whole_game_flags(stage),
+                                      "--num-episodes", str(a.whole_games), "--seed", str(a.whole_game_seed),
+                                      "--output", whole_game_output(stage.agent, stage.seed)], a.eval_args)
         cmd = [self.python, str(TRAINER), "--env-id", a.env_id, "--seed", str(stage.seed), "--run-name", stage.name]
         if stage.agent == "base":
             cmd += ["--total-timesteps", str(a.base_timesteps), "--stop-on-plateau"]
@@ -270,18 +443,53 @@ class Pipeline:
                 cmd += ["--memento-buffer", buffer_path(stage.context - 1)]
             if stage.agent == "memento":
                 cmd += ["--no-add-column"]
+            if stage.agent == "pnn_normal":
+                cmd += ["--add-column"]
         if self.wandb_flags:
-            cmd += ["--wandb-group", self.out.name, "--wandb-job-type", f"c{stage.context}_{stage.agent}"]
-        return cmd + shlex.split(a.train_args)
+            cmd += ["--wandb-group", self.record["wandb_group"] or self.out.name,
+                    "--wandb-job-type", f"c{stage.context}_{stage.agent}"]
+        return self.with_threads(cmd, a.train_args)
+
+    def whole_game_flags(self, stage: Stage) -> list[str]:
+        """The checkpoint and column policy of one whole-game agent (final checkpoints: latest.pt)."""
+        agent, s = stage.agent, stage.seed
+        if agent == "base_checkpoint":
+            return ["--checkpoint", self.checkpoint_of(1)]
+        if agent in ("base_final", "memento"):
+            return ["--checkpoint", f"runs/{train_name(2, agent, s)}/latest.pt"]
+        if agent == "pnn_normal":  # its new column, trained on the normal game
+            return ["--checkpoint", f"runs/{train_name(2, agent, s)}/latest.pt", "--column", "2"]
+        if agent == "memento_score":
+            return ["--checkpoint", f"whole_games/memento_score_s{s}.pt", "--policy", "score"]
+        checkpoint = ["--checkpoint", f"runs/{train_name(2, 'memento_pnn', s)}/latest.pt"]
+        if agent == "memento_pnn_score":
+            return [*checkpoint, "--policy", "score"]
+        return [*checkpoint, "--policy", "learned", "--selector", f"whole_games/probe_s{s}.pt"]
 
     def inputs_of(self, cmd: list[str]) -> dict[str, str]:
         paths = [cmd[i + 1] for i, f in enumerate(cmd[:-1]) if f in ("--init-checkpoint", "--memento-buffer",
-                                                                      "--checkpoint")]
+                                                                      "--checkpoint", "--selector")]
+        if "--stack" in cmd:
+            paths += cmd[cmd.index("--stack") + 1:cmd.index("--stack") + 3]
+        if "--run" in cmd:  # a selection reads every checkpoint of the run
+            run = self.out / cmd[cmd.index("--run") + 1]
+            paths += [str(f.relative_to(self.out)) for f in [run / "best.pt", run / "latest.pt",
+                                                              *sorted((run / "candidates").glob("*.pt"))]
+                      if f.is_file()]
         return {p: sha256(self.out / p) for p in paths}
 
     def outputs_of(self, stage: Stage) -> list[str]:
         if stage.kind == "eval":
             return [buffer_path(stage.context), buffer_path(stage.context).replace(".npz", ".summary.json")]
+        if stage.kind == "select":
+            return [selection_path(stage.seed)]
+        if stage.kind == "stack":
+            return [f"whole_games/memento_score_s{stage.seed}.pt"]
+        if stage.kind == "probe":
+            return [f"whole_games/probe_s{stage.seed}.pt"]
+        if stage.kind == "whole_game":
+            out = whole_game_output(stage.agent, stage.seed)
+            return [out, out.replace(".npz", ".summary.json")]
         return [f"runs/{stage.name}/{f}" for f in TRAIN_OUTPUTS]
 
     def files_match(self, recorded: dict[str, str]) -> str | None:
@@ -314,7 +522,13 @@ class Pipeline:
                                     f"after it) to redo it")
             print(f"note: stage {stage.name} is done but {problem}: it runs again", flush=True)
         if stage.kind == "train" and (run_dir / "latest.pt").is_file():
-            return "resume", [self.python, str(TRAINER), "--resume", f"runs/{stage.name}/latest.pt"]
+            problem = self.files_match(r.get("inputs", {}))
+            if problem is not None:  # the run's checkpoint or buffer is not the one it started from
+                raise PipelineError(f"stage {stage.name} cannot resume: its input {problem}; remove {run_dir} (and "
+                                    f"the stages after it) to redo it")
+            resume = [self.python, str(TRAINER), "--resume", f"runs/{stage.name}/latest.pt"]
+            return "resume", (resume if self.threads is None or "--torch-threads" in self.args.train_args
+                              else resume + ["--torch-threads", str(self.threads)])
         return "start", cmd
 
     def print_command(self, stage: Stage, action: str, cmd: list[str]) -> None:
@@ -329,8 +543,8 @@ class Pipeline:
             self.print_command(stage, "would skip (done)" if action == "skip" else f"would {action}", cmd)
         if self.assumed:
             print("# paths of stages after a best-seed choice assume the first seed of that context: "
-                  + ", ".join(f"{c}: {n}" for c, n in self.assumed.items()) + " (chosen after the runs: highest "
-                  "best_score in best.pt)", flush=True)
+                  + ", ".join(f"{c}: {n}" for c, n in self.assumed.items()) + " (chosen after the runs: context 1 by "
+                  "the selection games' mean, later contexts by best_score in best.pt)", flush=True)
 
     # ---- real run
     def run(self) -> int:
@@ -437,7 +651,11 @@ class Pipeline:
             shutil.rmtree(run_dir)  # interrupted before its first checkpoint: nothing to resume
         r["status"], r["starts"] = "running", r["starts"] + 1
         r.pop("note", None)
-        r["attempts"].append({"action": action, "command": shlex.join(cmd), "started_at": now()})
+        r["code"] = {"commit": self.code["commit"], "dirty": self.code["dirty"]}
+        r["attempts"].append({"action": action, "command": shlex.join(cmd), "started_at": now(),
+                              "commit": self.code["commit"], "dirty": self.code["dirty"]})
+        for folder in ("selections", "whole_games"):
+            (self.out / folder).mkdir(exist_ok=True)
         self.save()
         self.print_command(stage, f"{action} (start {r['starts']})", cmd)
         log = open(self.out / r["log"], "a", buffering=1)
@@ -466,9 +684,13 @@ class Pipeline:
             if finished and (run_dir / "best.pt").is_file():
                 return self.finish_record(stage, "done")
             if finished:
-                return self.finish_record(stage, "failed", "no game finished within the budget: no best.pt (raise "
-                                                           "the budget or lower --max-episode-frames)")
-        elif returncode == 0 and (self.out / buffer_path(stage.context)).is_file():
+                info = read_train_state(run_dir / "latest.pt")
+                games, window = info["train_state"].get("episodes", 0), info["args"].get("score_window_episodes")
+                return self.finish_record(stage, "failed", f"only {games} game(s) finished within the budget, fewer "
+                                                           f"than the score window of {window} "
+                                                           f"(--score-window-episodes): no best.pt (raise the budget, "
+                                                           f"lower the window or --max-episode-frames)")
+        elif returncode == 0 and all((self.out / o).is_file() for o in self.outputs_of(stage)):
             return self.finish_record(stage, "done")
         if interrupted:
             return self.finish_record(stage, "pending", f"interrupted (exit {returncode}); a rerun "
@@ -489,6 +711,42 @@ class Pipeline:
         print(f"==> [{stage.name}] {status}" + (f": {note}" if note else "")
               + (f" ({r['wall_s']:.1f} s)" if status == "done" else ""), flush=True)
 
+    def whole_game_stages(self) -> list[Stage]:
+        return [s for s in self.stages if s.kind == "whole_game"]
+
+    def write_whole_games(self) -> Path:
+        """whole_games.json: every whole-game agent's per-game scores by seed, with the checkpoints' sha256 and
+        the seeds that keep the test games apart from the buffer, selection and probe games (report.py reads it)."""
+        from memento_env import MementoBuffer
+
+        agents: dict[str, dict] = {}
+        for stage in self.whole_game_stages():
+            prov = MementoBuffer.load(self.out / whole_game_output(stage.agent, stage.seed)).metadata["provenance"]
+            seed = str(stage.seed if stage.seed is not None else self.best_seed_of_base())
+            entry = agents.setdefault(stage.agent, {"seeds": {}, "checkpoints": {}, "column_shares": {},
+                                                    "command": {}})
+            entry["seeds"][seed] = [float(x) for x in prov["episodes"]["score"]]
+            entry["checkpoints"][seed] = prov["checkpoint_sha256"]
+            entry["command"][seed] = self.rec(stage.name).get("command")
+            steps = np.asarray(prov["episodes"].get("column_steps") or [], float)
+            if steps.size:
+                entry["column_shares"][seed] = (steps.sum(0) / max(steps.sum(), 1.0)).tolist()
+        ordered = {a: agents[a] for a in WHOLE_GAME_AGENTS if a in agents}
+        data = {"env_id": self.args.env_id, "eval_seed": self.args.whole_game_seed,
+                "buffer_seeds": [self.args.buffer_seed], "select_seed": self.args.select_seed,
+                "probe_game_seeds": self.record["seeds"]["probe_games"], "games_per_seed": self.args.whole_games,
+                "commit": self.code["commit"], "dirty": self.code["dirty"],
+                "stage_commits": sorted({str(self.rec(s.name).get("code", {}).get("commit"))
+                                         for s in self.whole_game_stages()}),
+                "base_checkpoint": self.record["selections"].get("c1", {}).get("checkpoint"), "agents": ordered}
+        path = self.out / "whole_games.json"
+        write_json_atomic(path, data)
+        return path
+
+    def best_seed_of_base(self) -> int:
+        chosen = self.record["selections"]["c1"]["chosen"]
+        return int(chosen.rsplit("_s", 1)[1])
+
     def summary(self, actions: dict[str, str], interrupted: bool) -> int:
         counts: dict[str, list[str]] = {}
         for s in self.stages:
@@ -503,7 +761,14 @@ class Pipeline:
         for label, names in counts.items():
             print(f"  {label}: {', '.join(names)}", flush=True)
         for c, sel in self.record["selections"].items():
-            print(f"  best of context {c[1:]}: {sel['chosen']} (best_score {sel['best_scores'][sel['chosen']]:.2f})")
+            k = int(c[1:])
+            if k == 1:
+                pick = sel["selected"][sel["chosen"]]
+                why = (f"mean {pick['mean']:.2f} [{pick['ci95'][0]:.2f}, {pick['ci95'][1]:.2f}] over "
+                       f"{pick['n_games']} selection games; optimistic as the max over candidates and seeds")
+            else:
+                why = f"its Memento-PNN best_score {sel['best_scores'][sel['chosen']]:.2f}, a training-curve maximum"
+            print(f"  checkpoint that context {k + 1} starts from: {sel['checkpoint']} ({why})", flush=True)
         print(f"  pipeline.json: {self.out / 'pipeline.json'}", flush=True)
         if interrupted:
             print(f"interrupted: rerun the same command (with --out {self.out}) to continue", flush=True)
@@ -512,6 +777,9 @@ class Pipeline:
             print(f"failed stages: see {self.out / 'logs'}; rerun the same command (with --out {self.out}) after "
                   f"fixing them", flush=True)
             return 1
+        if self.whole_game_stages():
+            path = self.write_whole_games()
+            print(f"  whole games: {path}", flush=True)
         if self.args.report:
             result = subprocess.run([self.python, str(REPORT), str(self.out)])
             if result.returncode != 0:
@@ -534,14 +802,44 @@ def load_record(out: Path, env_id: str) -> dict | None:
                             f"expected {FORMAT_VERSION}")
     recorded_env = record.get("args", {}).get("env_id")
     if recorded_env != env_id:
-        raise PipelineError(f"{path}: field 'args.env_id' is {recorded_env}, expected {env_id} (--env-id)")
+        raise PipelineError(f"{path}: field 'args.env_id' is {recorded_env}, expected {env_id} (--env-id): this folder "
+                            f"holds a {recorded_env} pipeline; continue it with --env-id {recorded_env} (its full "
+                            f"command is in {out / 'logs'}), or pick a new --out for {env_id}")
     return record
+
+
+def check_stage_flags(args: Args) -> None:
+    """The game id and every stage's extra flags parse, before anything is written (a typo fails here, not after a
+    folder and a trainer were started)."""
+    import memento_env
+
+    try:
+        memento_env.env_info_for(args.env_id)
+    except ValueError as e:
+        raise PipelineError(f"--env-id {args.env_id}: {' '.join(str(e).split())}") from None
+    import column_selector
+    import evaluate_memento_buffer
+    import ppo_pnn_memento
+
+    checks = (("--train-args", args.train_args, "ppo_pnn_memento", ppo_pnn_memento.parse_args),
+              ("--eval-args", args.eval_args, "evaluate_memento_buffer", evaluate_memento_buffer.parse_args),
+              ("--probe-args", args.probe_args, "column_selector",
+               lambda a: tyro.cli(column_selector.Args, args=["--checkpoint", "x.pt", "--output", "x.pt", *a])))
+    for flag, extra, script, parse in checks:
+        if not extra:
+            continue
+        try:
+            with open(os.devnull, "w") as null, contextlib.redirect_stderr(null), contextlib.redirect_stdout(null):
+                parse(shlex.split(extra))
+        except SystemExit:
+            raise PipelineError(f"{flag} {extra!r}: not flags of {script}.py (run `python {script}.py --help`)") from None
 
 
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
     try:
         check_args(args)
+        check_stage_flags(args)
         out = Path(args.out or default_out(args.env_id))
         pipeline = Pipeline(args, out, load_record(out, args.env_id), args.dry_run)
         if args.dry_run:

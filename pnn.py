@@ -370,6 +370,62 @@ def load_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
+def stack_columns(base: PNN, top: PNN, top_column: int = -1) -> PNN:
+    """A 2-column agent from two separately trained models: column 1 = `base`'s first column, column 2 = `top`'s
+    column `top_column` with its adapters zero (V, alpha and A all 0), so that column 2 computes exactly what it
+    computed alone. The whole-game control "Memento (score)": the base column until the score boundary, then the
+    single-column Memento agent (Fedus et al. 2020), played by the same column selector as Memento-PNN."""
+    if base.arch["kind"] != top.arch["kind"] or base.obs_shape != top.obs_shape or base.num_actions != top.num_actions:
+        raise CheckpointError(f"stack: the models differ (obs_shape {base.obs_shape} vs {top.obs_shape}, actions "
+                              f"{base.num_actions} vs {top.num_actions}), expected two columns of one game")
+    if top_column % top.num_columns != 0:  # a later column reads its earlier ones: alone it is another function
+        raise CheckpointError(f"stack: column {top_column % top.num_columns + 1} of the top model has lateral "
+                              f"adapters, expected a single-column model (the Memento agent)")
+    stacked = PNN(base.obs_shape, base.num_actions, 0, base.arch["alpha_init"], tuple(base.arch["mlp_hidden"]))
+    stacked.arch.update(conv_layers=base.arch["conv_layers"], input_scale=base.arch["input_scale"])
+    stacked.add_column(alpha_init=base.column_alpha_inits[0])
+    stacked.columns[0].load_state_dict(base.columns[0].state_dict())
+    stacked.add_column(alpha_init=0.0)
+    source = top.columns[top_column]
+    with torch.no_grad():
+        for block, own in zip([*stacked.columns[1].blocks, stacked.columns[1].policy_head,
+                               stacked.columns[1].value_head],
+                              [*source.blocks, source.policy_head, source.value_head]):
+            block.W.load_state_dict(own.W.state_dict())
+            for part in [*block.V, *([block.A] if block.A is not None else [])]:
+                for param in part.parameters():
+                    param.zero_()
+            if block.alpha is not None:
+                block.alpha.zero_()
+    return stacked
+
+
+def stack_checkpoints(base_path: str | Path, top_path: str | Path, output: str | Path) -> dict:
+    """Write stack_columns(base, top) as a checkpoint. Its lineage (mode "stacked") names the buffer the top model
+    was trained on as column 2's buffer (what --policy score reads its boundary from) and both sources' sha256."""
+    import hashlib
+
+    def sha256(path) -> str:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+    base_ckpt, top_ckpt = load_checkpoint(base_path), load_checkpoint(top_path)
+    if (base_ckpt.get("env") or {}).get("env_id") != (top_ckpt.get("env") or {}).get("env_id"):
+        raise CheckpointError(f"{top_path}: field 'env.env_id' is {(top_ckpt.get('env') or {}).get('env_id')}, "
+                              f"expected {(base_ckpt.get('env') or {}).get('env_id')} (the game of {base_path})")
+    top_lineage = top_ckpt.get("lineage") or {}
+    if not top_lineage.get("memento_buffer_sha256"):
+        raise CheckpointError(f"{top_path}: field 'lineage.memento_buffer_sha256' is missing, expected a model "
+                              f"trained on a Memento buffer (its states define column 2's context)")
+    model = stack_columns(PNN.from_checkpoint(base_ckpt), PNN.from_checkpoint(top_ckpt))
+    lineage = {"mode": "stacked", "adapters": "zero", "parent_checkpoint": str(base_path),
+               "parent_checkpoint_sha256": sha256(base_path), "top_checkpoint": str(top_path),
+               "top_checkpoint_sha256": sha256(top_path), "memento_buffer": top_lineage.get("memento_buffer"),
+               "memento_buffer_sha256": top_lineage.get("memento_buffer_sha256"),
+               "parent_lineage": base_ckpt.get("lineage"), "top_lineage": top_lineage}
+    save_checkpoint(output, model, env=base_ckpt["env"], column=2, mode="stacked", lineage=lineage)
+    return lineage
+
+
 # ----- parameter counts and summary (Table 4.3, Appendix A) ----------------------------------------------------
 @dataclass
 class ParameterCounts:
@@ -422,6 +478,8 @@ def summary(model: PNN) -> str:
 
 @dataclass
 class SummaryArgs:
+    """Print a PNN's layers and parameter counts (thesis Appendix A, Table 4.3), or stack two checkpoints into the
+    2-column "Memento (score)" agent (--stack BASE.pt MEMENTO.pt --output OUT.pt)."""
     num_actions: int = 9
     """number of actions of the game (9 for Asterix / WizardOfWor as in Table 4.3)"""
     columns: int = 1
@@ -430,10 +488,26 @@ class SummaryArgs:
     """observation shape: (4, 84, 84) for the Atari stack, (d,) for an MLP column"""
     alpha_init: float = 0.01
     """initial value of every adapter scalar alpha (Table 4.1)"""
+    stack: tuple[str, ...] = ()
+    """BASE.pt TOP.pt: write a 2-column checkpoint, column 1 = BASE's column 1, column 2 = TOP's last column with
+    zero adapters (the whole-game control "Memento (score)"); needs --output"""
+    output: str | None = None
+    """where --stack writes its checkpoint (.pt)"""
 
 
 if __name__ == "__main__":
+    import sys
+
     import tyro
 
-    args = tyro.cli(SummaryArgs)
-    print(summary(PNN(args.obs_shape, args.num_actions, args.columns, args.alpha_init)))
+    args = tyro.cli(SummaryArgs, description=SummaryArgs.__doc__)
+    if args.stack:
+        if len(args.stack) != 2 or not args.output:
+            sys.exit("error: --stack needs two checkpoints (BASE.pt TOP.pt) and --output OUT.pt")
+        try:
+            stack_checkpoints(args.stack[0], args.stack[1], args.output)
+        except (CheckpointError, OSError) as e:
+            sys.exit(f"error: {' '.join(str(e).split())}")
+        print(f"stacked {args.stack[0]} (column 1) and {args.stack[1]} (column 2, zero adapters) -> {args.output}")
+    else:
+        print(summary(PNN(args.obs_shape, args.num_actions, args.columns, args.alpha_init)))

@@ -1,10 +1,14 @@
 """PPO trainer for the base, Memento and Memento-PNN agents (thesis Sec. 3.3, 4.1.4), in the style of CleanRL.
 
-One script, four modes, chosen by flags:
+One script, five modes, chosen by flags:
     base agent      python ppo_pnn_memento.py --env-id BreakoutNoFrameskip-v4
     continued base  python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt
     Memento-PNN     python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --memento-buffer b1.npz
     Memento agent   python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --memento-buffer b1.npz --no-add-column
+    PNN on normal   python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --add-column
+
+The continued base and the Memento agent continue the checkpoint's Adam state and KL coefficient
+(--reset-optimizer restarts them); a new column starts a fresh Adam over its own parameters.
 
 Defaults are Table 4.1 plus the RLlib Atari PPO settings the thesis ran with. Under torchrun (torchrun
 --nproc-per-node G ppo_pnn_memento.py ...) each of the G processes steps num_envs / G of the envs and the
@@ -26,7 +30,7 @@ import random
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -71,19 +75,24 @@ class Args:
     env_id: str | None = None
     """the game id: an Atari <Game>NoFrameskip-v4, MinAtar/<Game>-v1, or a vector-observation gymnasium id"""
     init_checkpoint: str | None = None
-    """checkpoint to start from (continued base, Memento or Memento-PNN)"""
+    """checkpoint to start from (continued base, Memento, Memento-PNN or PNN on the normal game)"""
     memento_buffer: str | None = None
     """Memento buffer (.npz from evaluate_memento_buffer.py): train on the Memento environment it defines"""
-    add_column: bool = True
-    """with --memento-buffer: add a new PNN column (Memento-PNN); --no-add-column keeps training the last
-    column (the single-column Memento agent)"""
+    add_column: bool | None = None
+    """add a new PNN column to --init-checkpoint's: with --memento-buffer the Memento-PNN column, without it
+    pnn_normal (a new column with laterals on the normal game: the capacity control); --no-add-column keeps
+    training the last column (with --memento-buffer the single-column Memento agent, without it base final)"""
+    reset_optimizer: bool = False
+    """when the last column keeps training from --init-checkpoint (continued base, Memento agent): start a fresh
+    Adam and beta = --kl-coeff instead of continuing the checkpoint's Adam state and beta (a new column always
+    starts fresh)"""
     allow_foreign_buffer: bool = False
     """accept a --memento-buffer that was not made from --init-checkpoint's last column (or a checkpoint in its
     lineage): a deliberate experiment, recorded in the lineage as foreign_buffer"""
     resume: str | None = None
     """continue an interrupted run from its runs/<run>/latest.pt; the other flags come from it, and only
-    --total-timesteps, the wandb flags, --save-every-updates, --torch-threads, --cuda, --device and the plateau
-    flags may change"""
+    --total-timesteps, the wandb flags, --save-every-updates, --torch-threads, --cuda, --device, the plateau
+    flags and --candidate-every-steps may change"""
     total_timesteps: int = 100_000_000
     """total agent steps (over all envs) of this run (Sec. 4.1.2: 100M after the checkpoint)"""
     max_episode_frames: int = 108_000
@@ -118,7 +127,8 @@ class Args:
     clip_coef: float = 0.1
     """PPO surrogate clip epsilon (Table 4.1)"""
     kl_coeff: float = 0.5
-    """initial coefficient beta of the KL penalty (Table 4.1)"""
+    """initial coefficient beta of the KL penalty (Table 4.1); a run that continues --init-checkpoint's column
+    continues its beta instead (--reset-optimizer takes this one); 0 turns the penalty off for good"""
     kl_target: float = 0.01
     """target d_target of the adaptive KL penalty, which beta follows (Table 4.1, eq. 2.32); not CleanRL's
     --target-kl, which stops the epochs early"""
@@ -144,14 +154,24 @@ class Args:
     save_every_updates: int = 10
     """write latest.pt every this many updates (and at exit, unless aborted in the middle of an update)"""
     score_window_episodes: int = 100
-    """episodes in the moving average of the game score; best.pt and the plateau detection start once this many
+    """episodes in the moving average of the game score; best.pt (its earliest maximum) starts once this many
     games have finished"""
     plateau_window_steps: int = 10_000_000
-    """a plateau: no improvement of the smoothed game score over this many agent steps"""
-    plateau_min_improvement: float = 0.01
-    """relative improvement of the smoothed game score that still counts as progress"""
+    """the plateau rule's window: at every multiple of this many agent steps the per-game scores of the last two
+    adjacent windows are compared, and a check passes when the one-sided 95% upper bound (Welch's t) of the
+    relative improvement (mean_recent - mean_previous) / max(|mean_previous|, 1 point) is below
+    --plateau-min-improvement; a plateau is two passing checks in a row"""
+    plateau_min_improvement: float = 0.05
+    """relative improvement of the mean game score from one window to the next that still counts as progress"""
+    plateau_min_games: int | None = None
+    """a plateau check counts only with at least this many finished games in each of its two windows (one that
+    does not count breaks a run of passing checks)"""
     stop_on_plateau: bool = False
     """stop the run (writing its checkpoints) when a plateau is detected"""
+    candidate_every_steps: int = 0
+    """write a full checkpoint (usable as --init-checkpoint) to runs/<run>/candidates/step_<global_step>.pt
+    whenever the run passes a multiple of this many agent steps, for an independent evaluation to choose from
+    (0: every --plateau-window-steps; -1: none)"""
 
     @property
     def batch_size(self) -> int:
@@ -179,10 +199,18 @@ def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor
     return advantages, advantages + values
 
 
+KL_COEFF_FLOOR = 1e-8  # beta never halves down to 0.0, from which neither rule could raise it again
+
+
+def floored_kl_coeff(new_kl_coeff: float, kl_coeff: float) -> float:
+    """A positive beta stays at or above KL_COEFF_FLOOR; a beta of 0 (--kl-coeff 0: no penalty) stays 0."""
+    return max(new_kl_coeff, KL_COEFF_FLOOR) if kl_coeff > 0 else new_kl_coeff
+
+
 def adapt_kl_coeff(kl_coeff: float, kl: float, kl_target: float) -> float:
-    """eq. 2.32: halve beta when the KL is below d_target / 1.5, double it when above d_target * 1.5."""
+    """eq. 2.32: halve beta when the KL is below d_target / 1.5, double it when above d_target * 1.5 (floored)."""
     if kl < kl_target / 1.5:
-        return kl_coeff / 2
+        return floored_kl_coeff(kl_coeff / 2, kl_coeff)
     if kl > kl_target * 1.5:
         return kl_coeff * 2
     return kl_coeff
@@ -190,35 +218,105 @@ def adapt_kl_coeff(kl_coeff: float, kl: float, kl_target: float) -> float:
 
 def adapt_kl_coeff_rllib(kl_coeff: float, kl: float, kl_target: float) -> float:
     """RLlib's PPO update_kl, the rule the thesis's runs used: beta x1.5 when the KL is above 2 d_target,
-    x0.5 when below d_target / 2."""
+    x0.5 when below d_target / 2 (floored)."""
     if kl > 2.0 * kl_target:
         return kl_coeff * 1.5
     if kl < 0.5 * kl_target:
-        return kl_coeff * 0.5
+        return floored_kl_coeff(kl_coeff * 0.5, kl_coeff)
     return kl_coeff
 
 
 KL_ADAPTATION = {"rllib": adapt_kl_coeff_rllib, "eq2.32": adapt_kl_coeff}
 
+PLATEAU_CONFIDENCE = 0.95  # one-sided: a check passes only when the improvement is significantly below the bar
+PLATEAU_SCORE_FLOOR = 1.0  # game points: the relative improvement of a mean score near 0 is taken against 1 point
 
-def plateau_reached(history: list[tuple[int, float]], window_steps: int, min_improvement: float) -> bool:
-    """True when the best smoothed score of the last `window_steps` agent steps is no more than
-    `min_improvement` (relative) above the best one before that window (Fig. 3.2a, detected instead of by eye)."""
-    if not history or history[-1][0] - history[0][0] < window_steps:
-        return False
-    window_start = history[-1][0] - window_steps
-    before = max(score for step, score in history if step <= window_start)
-    recent = max(score for step, score in history if step > window_start)
-    return recent <= before + min_improvement * abs(before)
+
+@dataclass
+class PlateauCheck:
+    """One comparison of two adjacent windows of per-game scores, (b - 2W, b - W] and (b - W, b] at boundary b."""
+    boundary_step: int
+    games_previous: int
+    games_recent: int
+    mean_previous: float | None
+    mean_recent: float | None
+    improvement: float | None  # (mean_recent - mean_previous) / max(|mean_previous|, PLATEAU_SCORE_FLOOR)
+    upper_bound: float | None  # its one-sided 95% upper confidence bound (Welch's t)
+    passed: bool | None  # upper_bound < min_improvement; None: too few games, the check does not count
+
+
+def welch_upper_bound(previous: np.ndarray, recent: np.ndarray, confidence: float) -> float:
+    """One-sided upper confidence bound of mean(recent) - mean(previous) by Welch's t (unequal variances,
+    Welch-Satterthwaite degrees of freedom)."""
+    from scipy import stats
+
+    difference = float(recent.mean() - previous.mean())
+    var_previous, var_recent = previous.var(ddof=1) / len(previous), recent.var(ddof=1) / len(recent)
+    se_squared = var_previous + var_recent
+    if se_squared == 0:  # every game of both windows scored the same: the difference is exact
+        return difference
+    dof = se_squared ** 2 / (var_previous ** 2 / (len(previous) - 1) + var_recent ** 2 / (len(recent) - 1))
+    return difference + float(stats.t.ppf(confidence, dof)) * math.sqrt(se_squared)
+
+
+def plateau_check(game_steps: list[int], game_scores: list[float], boundary_step: int, window_steps: int,
+                  min_games: int, min_improvement: float) -> PlateauCheck:
+    """The plateau rule's check at one window boundary, from the per-game scores and the agent step at which each
+    game ended (in step order). It passes when even the optimistic end of the improvement's 95% confidence
+    interval is below `min_improvement`: the mean game score has stopped rising by that much per window. The
+    bound is Welch's on the difference of the means, divided by max(|mean_previous|, 1 point) as if that were
+    exact. It errs towards "still improving": with per-game sd s and n games per window a check passes only when
+    about 1.645 s sqrt(2 / n) is below min_improvement x the mean (mean 80, sd 30, 5%: some 2,000 games a window
+    pass reliably, 200 hardly ever), so a run with few games is not stopped."""
+    steps = np.asarray(game_steps, dtype=np.int64)
+    scores = np.asarray(game_scores, dtype=np.float64)
+    start, middle, end = np.searchsorted(steps, [boundary_step - 2 * window_steps, boundary_step - window_steps,
+                                                 boundary_step], side="right")
+    previous, recent = scores[start:middle], scores[middle:end]
+    means = [float(w.mean()) if len(w) else None for w in (previous, recent)]
+    if min(len(previous), len(recent)) < max(min_games, 2):  # a variance needs 2 games
+        return PlateauCheck(boundary_step, len(previous), len(recent), *means, None, None, None)
+    scale = max(abs(means[0]), PLATEAU_SCORE_FLOOR)
+    improvement = (means[1] - means[0]) / scale
+    upper_bound = welch_upper_bound(previous, recent, PLATEAU_CONFIDENCE) / scale
+    return PlateauCheck(boundary_step, len(previous), len(recent), *means, improvement, upper_bound,
+                        bool(upper_bound < min_improvement))
+
+
+def plateau_reached(checks: list[dict]) -> bool:
+    """A plateau: the last two checks (at adjacent boundaries) both passed; a check that did not count breaks it."""
+    return len(checks) >= 2 and checks[-1]["passed"] is True and checks[-2]["passed"] is True
+
+
+def check_boundaries(previous_step: int, global_step: int, window_steps: int) -> list[int]:
+    """The window boundaries (multiples of window_steps) in (previous_step, global_step] at which a check can run:
+    from 2 windows on, the first with a previous window."""
+    first = max(previous_step // window_steps + 1, 2) * window_steps
+    return list(range(first, global_step + 1, window_steps))
+
+
+def plateau_step(game_steps: list[int], game_scores: list[float], last_step: int, window_steps: int,
+                 min_games: int, min_improvement: float) -> int | None:
+    """The first boundary at which the rule declares a plateau over a whole run's games (None: it does not
+    within last_step), the trainer's rule replayed offline, as on synthetic curves in the tests."""
+    checks = []
+    for boundary in check_boundaries(0, last_step, window_steps):
+        checks.append(asdict(plateau_check(game_steps, game_scores, boundary, window_steps, min_games,
+                                           min_improvement)))
+        if plateau_reached(checks):
+            return boundary
+    return None
 
 
 # ----- stage inputs and resume: what may be combined ---------------------------------------------------------------
 # flags a resume may change: how long the run goes on, where it reports, how it runs; not what it learns
 RESUME_MAY_CHANGE = ("total_timesteps", "wandb_mode", "wandb_project", "wandb_entity", "wandb_group",
                      "wandb_job_type", "save_every_updates", "stop_on_plateau", "plateau_window_steps",
-                     "plateau_min_improvement", "torch_threads", "cuda", "device")
-# a flag's value before it existed: a checkpoint written by an older trainer resumes the way it ran
-VALUE_BEFORE_THE_FLAG = {"kl_adaptation": "eq2.32"}
+                     "plateau_min_improvement", "plateau_min_games", "candidate_every_steps", "torch_threads",
+                     "cuda", "device")
+# a flag's value before it existed: a checkpoint written by an older trainer resumes the way it ran (its
+# continued runs started a fresh Adam and beta)
+VALUE_BEFORE_THE_FLAG = {"kl_adaptation": "eq2.32", "reset_optimizer": True}
 
 
 def flag(name: str) -> str:
@@ -273,6 +371,122 @@ def foreign_buffer_reason(provenance: dict, ckpt: dict, checkpoint_sha256: str) 
         return (f"field 'provenance.column' is {provenance.get('column')}, expected {last_column} "
                 f"(the checkpoint's last column)")
     return None
+
+
+MODES_WITH_A_NEW_COLUMN = ("memento_pnn", "pnn_normal")
+
+
+def stage_mode(init_checkpoint: str | None, memento_buffer: str | None, add_column: bool | None) -> str:
+    """The mode the stage flags choose; --add-column unset adds a column with a Memento buffer and not without."""
+    if not init_checkpoint:
+        return "base"
+    adds_a_column = bool(memento_buffer) if add_column is None else add_column
+    if memento_buffer:
+        return "memento_pnn" if adds_a_column else "memento"
+    return "pnn_normal" if adds_a_column else "continued_base"
+
+
+def mode_of_checkpoint(ckpt: dict) -> str:
+    """The mode a checkpoint's run was started in (one written before "mode" was stored: by its old flags, when
+    --add-column defaulted to True and mattered only with a buffer)."""
+    if ckpt.get("mode"):
+        return ckpt["mode"]
+    a = ckpt.get("args", {})
+    return ("base" if not a.get("init_checkpoint") else "continued_base" if not a.get("memento_buffer")
+            else "memento_pnn" if a.get("add_column", True) else "memento")
+
+
+def check_plateau_flags(args: Args) -> None:
+    if args.plateau_window_steps <= 0:
+        raise SystemExit(f"error: --plateau-window-steps {args.plateau_window_steps}: expected a positive number "
+                         f"of agent steps")
+    if args.plateau_min_games is not None and args.plateau_min_games < 2:
+        raise SystemExit(f"error: --plateau-min-games {args.plateau_min_games}: expected at least 2 (a window's "
+                         f"variance needs 2 games)")
+
+
+def continued_optimizer_state(parent: dict, model: PNN, where: str) -> dict:
+    """The parent checkpoint's Adam state, checked to belong to `model`'s trainable column parameter by
+    parameter (count and shapes), so that a continued run continues it."""
+    saved = parent.get("optimizer")
+    hint = "--reset-optimizer starts a fresh Adam and beta instead"
+    if not isinstance(saved, dict) or not {"state", "param_groups"} <= saved.keys():
+        raise SystemExit(f"error: --init-checkpoint {where}: field 'optimizer' missing or incomplete, expected the "
+                         f"Adam state of its last column ({hint})")
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    ids = [i for group in saved["param_groups"] for i in group["params"]]
+    if len(ids) != len(named):
+        raise SystemExit(f"error: --init-checkpoint {where}: field 'optimizer.param_groups' holds {len(ids)} "
+                         f"parameters, expected {len(named)} (its last column's) ({hint})")
+    for i, (name, p) in zip(ids, named):
+        for key, value in saved["state"].get(i, {}).items():
+            if key != "step" and tuple(value.shape) != tuple(p.shape):
+                raise SystemExit(f"error: --init-checkpoint {where}: field 'optimizer.state.{i}.{key}' has shape "
+                                 f"{list(value.shape)}, expected {list(p.shape)} (parameter {name}) ({hint})")
+    return saved
+
+
+def continued_kl_coeff(parent: dict, where: str) -> float:
+    """The parent's beta after its last update (the KL penalty's coefficient the continued run starts from)."""
+    kl_coeff = parent.get("kl_coeff", (parent.get("train_state") or {}).get("kl_coeff"))
+    if not isinstance(kl_coeff, (int, float)) or not math.isfinite(kl_coeff) or kl_coeff < 0:
+        raise SystemExit(f"error: --init-checkpoint {where}: field 'kl_coeff' is {kl_coeff!r}, expected the "
+                         f"non-negative beta of its last update (--reset-optimizer uses --kl-coeff instead)")
+    return float(kl_coeff)
+
+
+def rank_seeds(seed: int, rank: int, distributed: bool) -> tuple[int, int, int]:
+    """Seeds of python's random, numpy and torch: --seed in one process; under torchrun independent streams from
+    SeedSequence([seed, rank]) (seed + rank would give seed 1's rank 1 the stream of seed 2's rank 0)."""
+    if not distributed:
+        return seed, seed, seed
+    python_seed, numpy_seed, torch_seed = (int(x) for x in np.random.SeedSequence([seed, rank]).generate_state(3))
+    return python_seed, numpy_seed, torch_seed
+
+
+def budget_line(total_timesteps: int, batch_size: int) -> str | None:
+    """What runs of a --total-timesteps that is not a multiple of the batch (None when it is)."""
+    if total_timesteps % batch_size == 0:
+        return None
+    run = total_timesteps // batch_size * batch_size
+    return (f"{run:,} of {total_timesteps:,} agent steps: the budget rounds down to whole updates of "
+            f"{batch_size:,} (--total-timesteps, --num-envs x --num-steps)")
+
+
+def candidate_name(global_step: int) -> str:
+    return f"candidates/step_{global_step:09d}.pt"
+
+
+def drop_candidates_after(run_dir: Path, global_step: int, kept: list[dict]) -> list[str]:
+    """Delete the candidate checkpoints past `global_step` that the resumed state does not list: the updates
+    after it run again and write them again (as their metrics records). Returns the deleted names."""
+    listed = {c["path"] for c in kept}
+    dropped = []
+    for path in sorted((run_dir / "candidates").glob("step_*.pt")):
+        name = f"candidates/{path.name}"
+        try:
+            step = int(path.stem.removeprefix("step_"))
+        except ValueError:  # not one of ours
+            continue
+        if name not in listed and step > global_step:
+            path.unlink()
+            dropped.append(name)
+    return dropped
+
+
+def check_resume_inputs(resume: str, lineage: dict) -> None:
+    """A resumed run trains on the files it started from: its buffer (and its parent checkpoint, where it is still
+    there) must have the sha256 its lineage recorded, else the run would continue on other data."""
+    for key in ("memento_buffer", "parent_checkpoint"):
+        path, recorded = lineage.get(key), lineage.get(f"{key}_sha256")
+        if not path or not recorded or (key == "parent_checkpoint" and not Path(path).is_file()):
+            continue
+        if not Path(path).is_file():
+            raise SystemExit(f"error: --resume {resume}: field 'lineage.{key}' is {path}, which is missing; expected "
+                             f"the file the run started from")
+        if sha256_file(path) != recorded:
+            raise SystemExit(f"error: --resume {resume}: {path} has another sha256 than field 'lineage.{key}_sha256' "
+                             f"({recorded[:12]}...), expected the file the run started from (start a new run to use it)")
 
 
 def drop_records_after(path: Path, global_step: int) -> int:
@@ -602,7 +816,9 @@ def train(args: Args) -> dict:
             raise SystemExit(f"error: --resume {args.resume}: field 'world_size' is {saved_world_size}, this run has "
                              f"{ranks.world_size} process(es) (WORLD_SIZE); resume with the run's torchrun "
                              f"--nnodes x --nproc-per-node = {saved_world_size}")
+        check_resume_inputs(args.resume, resume_ckpt.get("lineage") or {})
     check_split(args, ranks)
+    check_plateau_flags(args)
 
     # ---- stage inputs: the parent checkpoint and the Memento buffer must agree with each other and the env id
     parent = load_checkpoint(args.init_checkpoint) if args.init_checkpoint and resume_ckpt is None else None
@@ -626,16 +842,24 @@ def train(args: Args) -> dict:
                 raise SystemExit(f"error: --memento-buffer {args.memento_buffer} was not made from --init-checkpoint "
                                  f"{args.init_checkpoint}: {reason} (--allow-foreign-buffer uses it anyway)")
             foreign_buffer = reason is not None
-    elif not args.add_column and args.init_checkpoint is None:
-        raise SystemExit("error: --no-add-column needs --init-checkpoint")
-    mode = ("base" if not args.init_checkpoint else "continued_base" if not args.memento_buffer
-            else "memento_pnn" if args.add_column else "memento")
+    if resume_ckpt is not None:  # the mode the run started in, whatever the flags' defaults are now
+        mode = mode_of_checkpoint(resume_ckpt)
+    elif args.add_column is not None and not args.init_checkpoint:
+        raise SystemExit(f"error: {'--add-column' if args.add_column else '--no-add-column'} needs "
+                         f"--init-checkpoint (the columns to add to or to continue)")
+    else:
+        mode = stage_mode(args.init_checkpoint, args.memento_buffer, args.add_column)
+    # args.json and the checkpoints hold what --add-column resolved to (None: a base run, no column to add)
+    args = replace(args, add_column=None if mode == "base" else mode in MODES_WITH_A_NEW_COLUMN)
+    # a fresh Adam and beta = --kl-coeff, or the parent's when its last column keeps training (issue 20.4)
+    optimizer_start = ("new" if resume_ckpt is not None or mode not in ("continued_base", "memento")
+                       else "reset" if args.reset_optimizer else "continued")
 
-    # ---- seeding (each rank samples its own actions and minibatches: seed + rank; rank 0 = a one-process run)
-    rank_seed = args.seed + ranks.rank
-    random.seed(rank_seed)
-    np.random.seed(rank_seed)
-    torch.manual_seed(rank_seed)
+    # ---- seeding (each rank samples its own actions and minibatches; one process: --seed)
+    python_seed, numpy_seed, torch_seed = rank_seeds(args.seed, ranks.rank, ranks.distributed)
+    random.seed(python_seed)
+    np.random.seed(numpy_seed)
+    torch.manual_seed(torch_seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = training_device(args, ranks)
     if ranks.distributed:
@@ -669,7 +893,7 @@ def train(args: Args) -> dict:
             model = PNN.from_checkpoint(resume_ckpt, expect={"obs_shape": obs_shape, "num_actions": num_actions})
         elif parent is not None:
             model = PNN.from_checkpoint(parent, expect={"obs_shape": obs_shape, "num_actions": num_actions})
-            if mode == "memento_pnn":
+            if mode in MODES_WITH_A_NEW_COLUMN:
                 model.add_column(seed=args.seed, alpha_init=args.alpha_init)  # Sec. 3.1: alpha in {1, 0.1, 0.01}
         else:
             model = PNN(obs_shape, num_actions, 1, args.alpha_init, args.mlp_hidden, seed=args.seed)
@@ -680,17 +904,27 @@ def train(args: Args) -> dict:
         trainable = list(model.trainable_parameters())
         optimizer = torch.optim.Adam(trainable, lr=args.learning_rate, eps=1e-5, fused=True)
         column = model.num_columns  # 1-based number of the trained column
+        kl_coeff = args.kl_coeff
+        if optimizer_start == "continued":  # the same column's Adam moments, step count and beta go on
+            optimizer.load_state_dict(continued_optimizer_state(parent, model, args.init_checkpoint))
+            for group in optimizer.param_groups:  # the parent's lr came with its state: this run's is the flag's
+                group["lr"] = args.learning_rate
+            kl_coeff = continued_kl_coeff(parent, args.init_checkpoint)
 
         lineage = {"mode": mode, "parent_checkpoint": args.init_checkpoint,
                    "parent_checkpoint_sha256": parent_sha256,
                    "memento_buffer": args.memento_buffer, "memento_buffer_sha256": buffer_sha256,
                    "foreign_buffer": foreign_buffer,
+                   # continued: the parent's Adam state and beta; reset (--reset-optimizer) or new: fresh ones
+                   "optimizer_and_kl_coeff": optimizer_start, "kl_coeff_start": kl_coeff,
                    "parent_lineage": parent.get("lineage") if parent else None}
 
         # ---- run folder, state, wandb
-        state = {"global_step": 0, "update": 0, "kl_coeff": args.kl_coeff, "best_score": -math.inf,
-                 "best_update": None, "plateau_step": None, "recent_scores": [], "score_history": [],
-                 "wandb_id": None, "episodes": 0}
+        # game_steps/game_scores: every finished game (the plateau rule's input, kept whole so that a resume with
+        # another --plateau-window-steps still has it); plateau_checks: PlateauCheck dicts; candidates: written ones
+        state = {"global_step": 0, "update": 0, "kl_coeff": kl_coeff, "best_score": -math.inf,
+                 "best_update": None, "plateau_step": None, "recent_scores": [], "game_steps": [], "game_scores": [],
+                 "plateau_checks": [], "candidates": [], "wandb_id": None, "episodes": 0}
         if resume_ckpt is not None:
             run_dir = Path(args.resume).parent
             optimizer.load_state_dict(resume_ckpt["optimizer"])
@@ -703,6 +937,11 @@ def train(args: Args) -> dict:
             if dropped:
                 print(f"resume: dropped {dropped} metrics.jsonl records past step {state['global_step']:,} "
                       f"(written after {args.resume})", flush=True)
+            # and the candidate checkpoints those updates wrote: they are written again, each listed once
+            gone = drop_candidates_after(run_dir, state["global_step"], state["candidates"]) if ranks.is_main else []
+            if gone:
+                print(f"resume: deleted {len(gone)} candidate checkpoint(s) past step {state['global_step']:,} "
+                      f"({', '.join(gone)}; written after {args.resume}, written again)", flush=True)
         else:
             # rank 0's name for all ranks: the default one holds the time, which differs between processes
             run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
@@ -784,6 +1023,16 @@ def train(args: Args) -> dict:
         log(f"{mode} | {env_id} | column {column}/{model.num_columns} | {num_updates} updates of "
             f"{args.batch_size} steps | run dir {run_dir}"
             + (f" | {ranks.world_size} processes of {num_envs} envs" if ranks.distributed else ""), flush=True)
+        if budget_line(args.total_timesteps, args.batch_size):
+            log(budget_line(args.total_timesteps, args.batch_size), flush=True)
+        if optimizer_start == "continued":
+            log(f"continuing the Adam state and beta {kl_coeff:.3g} of {args.init_checkpoint} (--reset-optimizer "
+                f"starts fresh ones)", flush=True)
+        elif optimizer_start == "reset":
+            log(f"--reset-optimizer: a fresh Adam and beta {kl_coeff:.3g} (--kl-coeff), not "
+                f"{args.init_checkpoint}'s", flush=True)
+        min_games = args.plateau_min_games or args.score_window_episodes
+        candidate_every = args.plateau_window_steps if args.candidate_every_steps == 0 else args.candidate_every_steps
         # torchrun forwards a signal to its workers that SLURM sends them as well: there only SIGINT twice aborts
         stop = StopFlag(repeated_sigterm_aborts=not ranks.distributed)
         start_time, start_step = time.time(), state["global_step"]
@@ -835,6 +1084,8 @@ def train(args: Args) -> dict:
                                key=lambda game: game[0][0])
                 for (step_of_end, episodic_return, score, length), rank in games:
                     recent_scores.append(score)
+                    state["game_steps"].append(step_of_end)
+                    state["game_scores"].append(score)
                     state["episodes"] += 1
                     metrics.log(step_of_end, {"charts/episodic_return": episodic_return, "charts/game_score": score,
                                               "charts/episodic_length": length,
@@ -903,21 +1154,37 @@ def train(args: Args) -> dict:
                 smoothed = float(np.mean(recent_scores)) if recent_scores else None
                 if smoothed is not None:
                     update_metrics["charts/smoothed_game_score"] = smoothed
-                # best.pt and the plateau from a full window only: the mean of a handful of early games is noise
+                # best.pt from a full window only: the mean of a handful of early games is noise
                 if len(recent_scores) == args.score_window_episodes:
-                    state["score_history"].append((state["global_step"], smoothed))
                     if smoothed > state["best_score"]:  # strict: best.pt is the EARLIEST update at the max (Fig. 3.2a)
                         state["best_score"], state["best_update"] = smoothed, state["update"]
                         save("best.pt")
-                    if state["plateau_step"] is None and plateau_reached(
-                            state["score_history"], args.plateau_window_steps, args.plateau_min_improvement):
+                # the plateau rule at each window boundary this update passed (Fig. 3.2a, tested instead of by eye)
+                update_start_step = state["global_step"] - args.batch_size
+                for boundary in check_boundaries(update_start_step, state["global_step"], args.plateau_window_steps):
+                    check = plateau_check(state["game_steps"], state["game_scores"], boundary,
+                                          args.plateau_window_steps, min_games, args.plateau_min_improvement)
+                    state["plateau_checks"].append(asdict(check))
+                    update_metrics.update({f"plateau/{k}": (float(v) if isinstance(v, bool) else v)
+                                           for k, v in asdict(check).items() if v is not None})
+                    if state["plateau_step"] is None and plateau_reached(state["plateau_checks"]):
                         state["plateau_step"] = state["global_step"]
                         update_metrics["plateau/plateau_step"] = state["plateau_step"]
-                        log(f"plateau detected at step {state['plateau_step']:,}: smoothed game score "
-                              f"{smoothed:.1f}, best {state['best_score']:.1f} (update {state['best_update']})",
-                              flush=True)
+                        log(f"plateau detected at step {state['plateau_step']:,}: mean game score "
+                            f"{check.mean_recent:.1f} over the {check.games_recent} games of the last "
+                            f"{args.plateau_window_steps:,} agent steps, {check.mean_previous:.1f} before "
+                            f"(improvement {check.improvement:+.1%}, 95% upper bound {check.upper_bound:+.1%} < "
+                            f"{args.plateau_min_improvement:.1%}, the second check in a row); best smoothed "
+                            f"{state['best_score']:.1f} (update {state['best_update']})", flush=True)
                         if args.stop_on_plateau:
                             stop.requested = True
+                # a candidate checkpoint for the independent evaluation that chooses the next stage's start
+                if candidate_every > 0 and (state["global_step"] // candidate_every
+                                            > update_start_step // candidate_every):
+                    state["candidates"].append({"path": candidate_name(state["global_step"]),
+                                                "global_step": state["global_step"], "update": state["update"],
+                                                "smoothed_game_score": smoothed})
+                    save(candidate_name(state["global_step"]))
                 metrics.log(state["global_step"], update_metrics)
                 if state["update"] % args.save_every_updates == 0:
                     save("latest.pt")
@@ -946,6 +1213,7 @@ def train(args: Args) -> dict:
         summary = {"run_dir": str(run_dir), "mode": mode, "column": column, "global_step": state["global_step"],
                    "updates": state["update"], "best_score": state["best_score"], "best_update": state["best_update"],
                    "plateau_step": state["plateau_step"], "frozen_columns_unchanged": frozen_unchanged,
+                   "candidates": [str(run_dir / c["path"]) for c in state["candidates"]],
                    # a stop on the plateau (--stop-on-plateau) is a finished run, not an interruption
                    "interrupted": (stop.requested and state["update"] < num_updates
                                    and not (args.stop_on_plateau and state["plateau_step"] is not None)),
@@ -974,8 +1242,8 @@ def train(args: Args) -> dict:
 # ----- command line: --help in Args' sections, the flags flat as CleanRL's -----------------------------------------
 # the first field of each section of Args (as its comments divide it) -> the --help group it opens and its title
 HELP_SECTIONS = {"exp_name": ("run", "Run, logging and hardware"),
-                 "env_id": ("stage", "Game and stage inputs (the four modes: base, continued base, Memento-PNN, "
-                                     "Memento; see the description above)"),
+                 "env_id": ("stage", "Game and stage inputs (the five modes: base, continued base, Memento-PNN, "
+                                     "Memento, PNN on the normal game; see the description above)"),
                  "learning_rate": ("ppo", "PPO: Table 4.1 and RLlib's Atari PPO, as the thesis ran it"),
                  "save_every_updates": ("checkpoints", "Checkpoints and plateau")}
 # what a flag does when it is not given, for --help instead of "(default: None)"
@@ -983,10 +1251,15 @@ HELP_UNSET = {"run_name": "{env_id}__{exp_name}__{seed}__{unix time}, as CleanRL
               "wandb_entity": "your wandb default entity", "wandb_group": "none", "wandb_job_type": "none",
               "env_id": "the checkpoint's game, else BreakoutNoFrameskip-v4",
               "init_checkpoint": "none: a fresh base agent", "memento_buffer": "none: the normal game",
-              "resume": "none: a new run", "max_grad_norm": "off, as in the thesis"}
+              "resume": "none: a new run", "max_grad_norm": "off, as in the thesis",
+              "add_column": "yes with --memento-buffer (Memento-PNN), no without (base final)",
+              "plateau_min_games": "--score-window-episodes"}
 METAVARS = {"run_name": "NAME", "wandb_entity": "STR", "wandb_group": "STR", "wandb_job_type": "STR",
             "env_id": "ID", "init_checkpoint": "PATH", "memento_buffer": "PATH", "resume": "PATH",
-            "max_grad_norm": "FLOAT", "device": "{auto,cpu,cuda,cuda:N}"}
+            "max_grad_norm": "FLOAT", "device": "{auto,cpu,cuda,cuda:N}", "plateau_min_games": "INT"}
+# --add-column / --no-add-column: two flags for one field of three values (unset: what --memento-buffer implies);
+# tyro would render bool | None as "--add-column {None,True,False}"
+NO_ADD_COLUMN_HELP = "keep training --init-checkpoint's last column (see --add-column)"
 
 
 def field_docstrings(cls) -> dict[str, str]:
@@ -1011,6 +1284,12 @@ def cli_sections() -> type:
             groups[HELP_SECTIONS[f.name][0]] = (HELP_SECTIONS[f.name][1], [])
         unset = f"(default: {HELP_UNSET[f.name]})" if f.name in HELP_UNSET else None
         marker = tyro.conf.arg(help=docs[f.name], metavar=METAVARS.get(f.name), help_behavior_hint=unset)
+        if f.name == "add_column":
+            no_marker = tyro.conf.arg(help=NO_ADD_COLUMN_HELP, help_behavior_hint="")
+            list(groups.values())[-1][1].extend([
+                ("add_column", Annotated[bool, tyro.conf.FlagCreatePairsOff, marker], field(default=False)),
+                ("no_add_column", Annotated[bool, tyro.conf.FlagCreatePairsOff, no_marker], field(default=False))])
+            continue
         list(groups.values())[-1][1].append((f.name, Annotated[hints[f.name], marker], field(default=f.default)))
     # CleanRL's --track: a command-line spelling of --wandb-mode online, not a field of Args
     track = tyro.conf.arg(help="CleanRL's --track: the same as --wandb-mode online")
@@ -1031,6 +1310,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
     # the description is the docstring up to its last paragraph, which is for readers of the code
     cli = tyro.cli(cli_sections(), args=argv, description=__doc__.split("\nRead top to bottom")[0])
     flat = {k: v for section in fields_of(cli).values() for k, v in section.items()}
+    add_column, no_add_column = flat["add_column"], flat.pop("no_add_column")
+    if add_column and no_add_column:
+        raise SystemExit("error: --add-column adds a new column, --no-add-column keeps training the last one: "
+                         "pass one")
+    flat["add_column"] = True if add_column else False if no_add_column else None
     if flat.pop("track"):
         if flat["wandb_mode"] == "disabled":
             raise SystemExit("error: --track logs to wandb online, --wandb-mode disabled turns it off: pass one")

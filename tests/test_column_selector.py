@@ -93,11 +93,11 @@ def test_whole_game_play_with_the_score_selector(tmp_path):
     buffer1 = buffer_of_states(tmp_path / "b1.npz", BREAKOUT, [0] * 5, game_score=1.0)  # boundary: score 1
     ckpt = two_column_checkpoint(tmp_path / "c2.pt", BREAKOUT, buffer1)
     setup = ev.prepare(ev.Args(checkpoint=str(ckpt), output=str(tmp_path / "whole.npz"), policy="score",
-                               num_episodes=8, num_envs=4, epsilon=1.0, allow_large_epsilon=True, device="cpu",
+                               num_episodes=32, num_envs=4, epsilon=1.0, allow_large_epsilon=True, device="cpu",
                                max_episode_frames=400, fidelity_states=2))
     results, stats = ev.evaluate(setup, record_trajectories=True, progress=False)
     path, summary = ev.finish(setup, results, stats)
-    assert summary["column_policy"] == "score" and len(summary["per_episode"]) == 8
+    assert summary["column_policy"] == "score" and len(summary["per_episode"]) == 32
     switched = 0
     for r, row in zip(results, summary["per_episode"]):
         assert sum(r.column_steps) == r.agent_steps and abs(sum(row["column_share"]) - 1.0) < 1e-9
@@ -109,7 +109,7 @@ def test_whole_game_play_with_the_score_selector(tmp_path):
             assert r.switches == [{"agent_step": first, "column": 2, "frame": first}]
             assert r.column_steps == [first, r.agent_steps - first]
             switched += 1
-    assert switched >= 1  # a random Breakout agent scores 1 in some of 8 games
+    assert switched >= 1  # a random Breakout agent scores 1 in some of 32 independent games
 
 
 def test_bad_selector_inputs_are_one_line_errors(freeway, freeway_selector, tmp_path):

@@ -33,9 +33,16 @@ def torchrun(script: Path, *flags) -> list[str]:
     return [str(TORCHRUN), "--standalone", "--nproc-per-node", "2", str(script), *flags]
 
 
+def torchrun_env(folder: Path) -> dict:
+    # torchrun's /tmp/torchelastic_* folders go to the test's own folder (pytest removes it), not to /tmp
+    tmp = Path(folder) / "tmp"
+    tmp.mkdir(exist_ok=True)
+    return {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp)}
+
+
 def run_torchrun(script, *flags, cwd, timeout=240):
     result = subprocess.run(torchrun(script, *flags), cwd=cwd, capture_output=True, text=True,
-                            timeout=timeout, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                            timeout=timeout, env=torchrun_env(cwd))
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return result
 
@@ -90,7 +97,7 @@ def test_split_gradient_averaged_over_two_ranks_is_the_whole_batch_gradient(tmp_
     script = tmp_path / "split_gradient.py"
     script.write_text(SPLIT_GRADIENT)
     subprocess.run(torchrun(script), cwd=tmp_path, check=True, capture_output=True, timeout=180,
-                   env={**os.environ, "PYTHONPATH": str(ROOT), "TESTS_DIR": str(ROOT / "tests")})
+                   env={**torchrun_env(tmp_path), "TESTS_DIR": str(ROOT / "tests")})
     ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
     model, batch = fixed_batch()
     loss, _ = ppo_loss(model, batch, torch.arange(ROWS), 0.5, Args())
@@ -171,7 +178,7 @@ def test_two_rank_run_writes_one_folder_with_every_ranks_games(uninterrupted):
 def test_interrupted_two_rank_run_resumes_to_the_uninterrupted_one(uninterrupted, tmp_path):
     run = subprocess.Popen(torchrun(ROOT / "ppo_pnn_memento.py", *FLAGS, "--run-name", "interrupted"), cwd=tmp_path,
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                           env={**os.environ, "PYTHONPATH": str(ROOT)})
+                           env=torchrun_env(tmp_path))
     latest = tmp_path / "runs" / "interrupted" / "latest.pt"
     try:
         deadline = time.time() + 180

@@ -27,7 +27,9 @@ EVAL_ARGS = "--num-envs 2 --allow-large-epsilon --epsilon 0.5"
 def pipeline_argv(out: Path, *extra: str) -> list[str]:
     return [sys.executable, str(ROOT / "pipeline.py"), "--env-id", GAME, "--contexts", "3", "--base-seeds", "1", "2",
             "--seeds", "1", "--baselines", "--base-timesteps", "256", "--context-timesteps", "256",
-            "--eval-episodes", "4", "--parallel", "2", "--out", str(out), f"--train-args={TRAIN_ARGS}",
+            "--eval-episodes", "4", "--select-episodes", "2", "--whole-games", "3", "--parallel", "2",
+            "--out", str(out), f"--train-args={TRAIN_ARGS}",
+            "--probe-args=--episodes-per-context 4 --max-steps-per-episode 20 --epochs 50 --num-envs 2",
             f"--eval-args={EVAL_ARGS}", *extra]
 
 
@@ -85,14 +87,15 @@ def test_sigint_stops_the_pipeline_and_a_rerun_resumes_without_repeating_stages(
 
     assert r["second"].returncode == 0, r["second"].stdout[-3000:] + r["second"].stderr[-2000:]
     second = r["after_second"]["stages"]
-    assert len(second) == 2 + 1 + 2 * (3 + 1) and all(s["status"] == "done" for s in second.values())
+    # 2 base seeds and their selections, c1_eval, 2 x (4 agents + eval), whole games: base checkpoint + 8 stages
+    assert len(second) == 2 + 2 + 1 + 2 * (4 + 1) + 1 + 8 and all(s["status"] == "done" for s in second.values())
     for name, s in second.items():
         if name in interrupted:
             # a run stopped after its first update resumes; one stopped before it had any checkpoint restarts
             again = "resume" if name in r["had_latest"] else "start"
             assert s["starts"] == 2 and [a["action"] for a in s["attempts"]] == ["start", again], name
             if again == "resume":
-                assert s["attempts"][1]["command"].endswith(f"--resume runs/{name}/latest.pt")
+                assert f"ppo_pnn_memento.py --resume runs/{name}/latest.pt" in s["attempts"][1]["command"]
         else:  # finished stages did not run twice, and their files are untouched
             assert s["starts"] == 1, name
     for path, (mtime, digest) in r["files_before"].items():
@@ -118,28 +121,40 @@ def test_every_checkpoint_and_buffer_lineage_agrees_with_pipeline_json(interrupt
             for file in ("best.pt", "latest.pt"):
                 lineage = load_checkpoint(out / "runs" / name / file)["lineage"]
                 assert lineage["mode"] == {"base": "base", "base_final": "continued_base", "memento": "memento",
-                                           "memento_pnn": "memento_pnn"}[s["agent"]]
+                                           "memento_pnn": "memento_pnn", "pnn_normal": "pnn_normal"}[s["agent"]]
                 if s["agent"] == "base":
                     assert lineage["parent_checkpoint"] is None
                     continue
                 assert lineage["parent_checkpoint"] == flags["--init-checkpoint"]
                 assert lineage["parent_checkpoint_sha256"] == recorded[flags["--init-checkpoint"]]
                 assert lineage["parent_checkpoint_sha256"] == s["inputs"][flags["--init-checkpoint"]]
-                if s["agent"] == "base_final":
+                if s["agent"] in ("base_final", "pnn_normal"):
                     assert lineage["memento_buffer"] is None
                 else:
                     assert flags["--memento-buffer"] == f"buffers/c{s['context'] - 1}_buffer.npz"
                     assert lineage["memento_buffer_sha256"] == recorded[flags["--memento-buffer"]]
-        else:
+        elif s["kind"] in ("eval", "whole_game"):
             prov = MementoBuffer.load(out / flags["--output"]).metadata["provenance"]
             assert prov["checkpoint_sha256"] == recorded[flags["--checkpoint"]]
-            if s["context"] >= 2:  # Sec. 4.2.2: column k evaluated from buffer k-1's states
+            assert prov["seed"] == (1 if s["kind"] == "eval" else 1000)  # test games apart from buffer games
+            if s["kind"] == "eval" and s["context"] >= 2:  # Sec. 4.2.2: column k evaluated from buffer k-1's states
                 assert prov["source_buffer_sha256"] == recorded[f"buffers/c{s['context'] - 1}_buffer.npz"]
-    # the compared agents of a context share one start checkpoint: the best seed's best.pt of the context before
+    # the compared agents of a context share one start checkpoint: context 2's by the selection games, later the
+    # best seed's best.pt of the context before
     for k in (2, 3):
+        agents = ("memento_pnn", "memento", "base_final", "pnn_normal")
         starts = {stages[f"c{k}_{a}_s1"]["argv"][stages[f"c{k}_{a}_s1"]["argv"].index("--init-checkpoint") + 1]
-                  for a in ("memento_pnn", "memento", "base_final")}
+                  for a in agents}
         chosen = record["selections"][f"c{k - 1}"]["chosen"]
+        assert starts == {record["selections"][f"c{k - 1}"]["checkpoint"]}
+        if k == 2:
+            selected = record["selections"]["c1"]["selected"]
+            assert selected[chosen]["mean"] == max(v["mean"] for v in selected.values())
+            selection = json.loads((out / f"selections/{chosen}.json").read_text())
+            assert selection["chosen"] == record["selections"]["c1"]["checkpoint"]
+            assert selection["chosen_mean"] == max(c["mean"] for c in selection["candidates"])
+            assert all(len(c["scores"]) == 2 for c in selection["candidates"])
+            continue
         assert starts == {f"runs/{chosen}/best.pt"}
         scores = record["selections"][f"c{k - 1}"]["best_scores"]
         assert scores[chosen] == max(scores.values())
@@ -149,7 +164,7 @@ def test_every_checkpoint_and_buffer_lineage_agrees_with_pipeline_json(interrupt
 def test_memento_pnn_columns_keep_their_parents_columns_bit_identical(interrupted_then_finished):
     out, record = interrupted_then_finished["out"], interrupted_then_finished["after_second"]
     for k in (2, 3):  # column k trained; columns 1..k-1 frozen: bitwise the parent checkpoint's
-        parent = load_checkpoint(out / f"runs/{record['selections'][f'c{k - 1}']['chosen']}/best.pt")["model"]
+        parent = load_checkpoint(out / record["selections"][f"c{k - 1}"]["checkpoint"])["model"]
         child = load_checkpoint(out / f"runs/c{k}_memento_pnn_s1/latest.pt")["model"]
         assert child["architecture"]["num_columns"] == parent["architecture"]["num_columns"] + 1 == k
         frozen = parent["state_dict"]  # all of the parent's columns
@@ -206,7 +221,8 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
     assert result.returncode == 0, result.stderr
     assert not out.exists()  # nothing written
     commands = parse_dry_run(result.stdout)
-    assert len(commands) == 2 + 1 + 2 * (3 * 2 + 1)
+    # base seeds, selections, c1_eval, 2 contexts x (4 agents x 2 seeds + eval), whole games: 1 + 2 x 8
+    assert len(commands) == 2 + 2 + 1 + 2 * (4 * 2 + 1) + 1 + 2 * 8
     assert {cwd for cwd, _ in commands.values()} == {str(out)}
     assert "assume the first seed" in result.stdout
 
@@ -217,10 +233,21 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
     for name, (_, cmd) in commands.items():
         assert cmd[0] == sys.executable
         f = flags(cmd)
+        if name.startswith("c1_select_s"):
+            assert cmd[1] == str(ROOT / "select_checkpoint.py") and f["--run"] == f"runs/c1_base_s{name[-1]}"
+            assert f["--seed"] == "100" and f["--num-envs"] == "16"
+            continue
+        if name.startswith(("wg_", "stack_", "probe_")):
+            if name.startswith("wg_"):  # whole games: the test seed, never a buffer's
+                assert f["--seed"] == "1000" and f["--num-episodes"] == "200" and cmd[-2:] == ["--num-envs", "16"]
+                assert f["--output"].startswith("whole_games/")
+            if name.startswith("wg_memento_pnn_"):
+                assert f["--checkpoint"] == f"runs/c2_memento_pnn_s{name[-1]}/latest.pt"
+            continue
         if "_eval" in name:
             assert cmd[1] == str(ROOT / "evaluate_memento_buffer.py") and cmd[-2:] == ["--num-envs", "16"]
             k = int(name[1])
-            assert f["--output"] == f"buffers/c{k}_buffer.npz" and f["--num-episodes"] == "9"
+            assert f["--output"] == f"buffers/c{k}_buffer.npz" and f["--num-episodes"] == "9" and f["--seed"] == "1"
             chain = "runs/c1_base_s3/best.pt" if k == 1 else f"runs/c{k}_memento_pnn_s1/best.pt"
             assert f["--checkpoint"] == chain  # dry run: the first seed stands in for the best one
             assert f.get("--memento-buffer") == (None if k == 1 else f"buffers/c{k - 1}_buffer.npz")
@@ -234,16 +261,78 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
             continue
         assert f["--total-timesteps"] == "7000" and "--stop-on-plateau" not in f
         assert f["--init-checkpoint"] == ("runs/c1_base_s3/best.pt" if k == 2 else "runs/c2_memento_pnn_s1/best.pt")
-        assert f.get("--memento-buffer") == (None if agent == "base_final" else f"buffers/c{k - 1}_buffer.npz")
+        assert f.get("--memento-buffer") == (None if agent in ("base_final", "pnn_normal")
+                                             else f"buffers/c{k - 1}_buffer.npz")
         assert ("--no-add-column" in f) == (agent == "memento")
+        assert ("--add-column" in f) == (agent == "pnn_normal")
+
+
+def test_whole_games_json_holds_every_agent_on_disjoint_seeds_with_the_code(interrupted_then_finished):
+    import pipeline
+
+    out, record = interrupted_then_finished["out"], interrupted_then_finished["after_second"]
+    data = json.loads((out / "whole_games.json").read_text())
+    assert list(data["agents"]) == list(pipeline.WHOLE_GAME_AGENTS)
+    assert data["eval_seed"] == 1000 and 1000 not in data["buffer_seeds"] + data["probe_game_seeds"]
+    assert data["eval_seed"] != data["select_seed"]
+    for agent, entry in data["agents"].items():
+        assert all(len(scores) == 3 for scores in entry["seeds"].values()), agent
+        stage = "wg_base_checkpoint" if agent == "base_checkpoint" else f"wg_{agent}_s1"
+        checkpoint = record["stages"][stage]["argv"][record["stages"][stage]["argv"].index("--checkpoint") + 1]
+        assert set(entry["checkpoints"].values()) == {sha256_file(out / checkpoint)}
+    assert data["agents"]["base_checkpoint"]["seeds"].keys() == {record["selections"]["c1"]["chosen"][-1]}
+    for agent in ("memento_score", "memento_pnn_score", "memento_pnn_learned"):
+        shares = data["agents"][agent]["column_shares"]["1"]
+        assert len(shares) == 2 and abs(sum(shares) - 1) < 1e-9
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    assert record["code"]["commit"] == data["commit"] == head and isinstance(record["code"]["dirty"], bool)
+    assert record["code"]["scripts"]["pipeline.py"] == sha256_file(ROOT / "pipeline.py")
+    assert all(s["code"]["commit"] == head for s in record["stages"].values())
+
+
+def test_a_run_whose_input_changed_is_not_resumed(tmp_path):
+    import pipeline
+
+    out = tmp_path / "p"
+    args = pipeline.Args(env_id=GAME, out=str(out))
+    p = pipeline.Pipeline(args, out, None, dry_run=False)
+    run = out / "runs" / "c1_base_s1"
+    run.mkdir(parents=True)
+    (run / "latest.pt").write_bytes(b"x")
+    (out / "input.pt").write_bytes(b"parent")
+    p.rec("c1_base_s1")["inputs"] = {"input.pt": sha256_file(out / "input.pt")}
+    assert p.decide(p.by_name["c1_base_s1"])[0] == "resume"
+    (out / "input.pt").write_bytes(b"another parent")
+    with pytest.raises(pipeline.PipelineError, match="cannot resume: its input input.pt changed"):
+        p.decide(p.by_name["c1_base_s1"])
+
+
+def test_parallel_stages_share_the_cores(tmp_path):
+    import os
+
+    import pipeline
+
+    args = pipeline.Args(env_id=GAME, parallel=2, baselines=True, train_args="--num-envs 4")
+    p = pipeline.Pipeline(args, tmp_path / "p", None, dry_run=True)
+    threads = str(max(1, (os.cpu_count() or 1) // 2))
+    cmd = p.fresh_command(p.by_name["c1_base_s1"])
+    assert cmd[cmd.index("--torch-threads") + 1] == threads
+    args = pipeline.Args(env_id=GAME, parallel=2, train_args="--torch-threads 3")
+    cmd = pipeline.Pipeline(args, tmp_path / "q", None, dry_run=True).fresh_command(p.by_name["c1_base_s1"])
+    assert cmd.count("--torch-threads") == 1 and cmd[cmd.index("--torch-threads") + 1] == "3"
 
 
 def test_bad_input_is_one_line_error(tmp_path):
     for extra, message in ((["--contexts", "0"], "--contexts 0"), (["--seeds", "1", "1"], "a seed appears twice"),
-                           (["--train-args=--num-envs '8"], "not shell syntax")):
-        result = run_to_end([sys.executable, str(ROOT / "pipeline.py"), "--out", str(tmp_path / "x"), "--dry-run",
-                             *extra])
+                           (["--train-args=--num-envs '8"], "not shell syntax"),
+                           (["--whole-game-seed", "1"], "--whole-game-seed 1: is also --buffer-seed"),
+                           (["--whole-game-seed", "1500"], "is also --probe-seed"),
+                           (["--eval-args=--seed 3"], "--eval-args sets --seed"),
+                           (["--env-id", "MinAtar/Brekout-v1"], "expected 'MinAtar/<Game>-v1'"),
+                           (["--train-args=--num-env 3"], "not flags of ppo_pnn_memento.py")):
+        result = run_to_end([sys.executable, str(ROOT / "pipeline.py"), "--out", str(tmp_path / "x"), *extra])
         assert result.returncode != 0 and "Traceback" not in result.stderr
         assert result.stderr.strip().startswith("error:") and message in result.stderr, result.stderr
+        assert not (tmp_path / "x").exists()  # nothing written before the input is known to be good
     result = run_to_end([sys.executable, str(ROOT / "report.py"), str(tmp_path)])
     assert result.returncode != 0 and result.stderr.strip().startswith("error:") and "Traceback" not in result.stderr

@@ -111,6 +111,8 @@ def test_memento_agent_and_continued_base_keep_one_column(base_run):
         state = ckpt["model"]["state_dict"]
         assert not all(torch.equal(state[k], parent[k]) for k in parent)  # the one column kept training
         assert ckpt["lineage"]["parent_checkpoint"].endswith("latest.pt")
+        assert ckpt["lineage"]["optimizer_and_kl_coeff"] == "continued"  # both keep the parent's column: its Adam
+        assert ckpt["args"]["add_column"] is False  # what the unset --add-column resolved to
 
 
 def run_script(*flags):
@@ -171,14 +173,13 @@ def read_records(run_dir):
     return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_best_pt_and_plateau_wait_for_a_full_score_window():
+def test_best_pt_waits_for_a_full_score_window():
     # games capped at 200 frames (50 agent steps): each of the 2 envs finishes 2 to 3 games in 128 steps
     cfg = {**TINY, "max_episode_frames": 200}
     never_full = train(Args(**cfg, exp_name="never_full", score_window_episodes=1000))
     run_dir = Path(never_full["run_dir"])
     assert [r for r in read_records(run_dir) if "charts/game_score" in r]  # games did finish ...
     assert not (run_dir / "best.pt").exists() and never_full["best_update"] is None  # ... but no best.pt
-    assert load_checkpoint(run_dir / "latest.pt")["train_state"]["score_history"] == []  # no plateau input
     full = train(Args(**cfg, exp_name="full", score_window_episodes=2))
     best = load_checkpoint(Path(full["run_dir"]) / "best.pt")
     assert len(best["train_state"]["recent_scores"]) == 2
@@ -245,7 +246,7 @@ def test_help_shows_the_sections_the_description_and_what_differs_from_cleanrl()
     headings = ["run options", "stage options", "ppo options", "checkpoints options"]
     assert all(h in out for h in headings)
     assert [out.index(h) for h in headings] == sorted(out.index(h) for h in headings)
-    assert "One script, four modes" in out.split(headings[0])[0]  # the docstring is the description
+    assert "One script, five modes" in out.split(headings[0])[0]  # the docstring is the description
     assert "{None}" not in out and "(default: None)" not in out  # no None types or defaults shown for unset flags
     assert out.count("(default: {env_id}__{exp_name}__{seed}__{unix time}") == 1
     section_of = {h: out.split(h)[1].split("options ─")[0] for h in headings}
@@ -254,6 +255,11 @@ def test_help_shows_the_sections_the_description_and_what_differs_from_cleanrl()
     assert "--stop-on-plateau" in section_of["checkpoints options"] and "--track" in section_of["run options"]
     text = " ".join(out.replace("│", " ").split())  # the help's words, without the boxes and line breaks
     assert "not CleanRL's --target-kl" in text  # a CleanRL-like name with another meaning says so
+    # --add-column is a flag pair whose unset value depends on --memento-buffer, and the help says which
+    assert "--add-column add a new PNN column" in text and "--no-add-column keep training" in text
+    assert "(default: yes with --memento-buffer (Memento-PNN), no without (base final))" in text
+    assert "{None,True,False}" not in out
+    assert "Welch's t" in text and "two passing checks in a row" in text  # the plateau rule, in its flag's help
     for f in dataclasses.fields(Args):  # every field is a flag under its flat name (pipeline.py, README use them)
         assert f"--{f.name.replace('_', '-')}" in out, f.name
 
@@ -274,3 +280,133 @@ def test_command_line_keeps_flat_flags_and_takes_cleanrls_track_and_the_evaluato
         with pytest.raises(SystemExit, match=message):
             train(Args(**TINY, **flags))
     assert not Path("runs").exists()  # refused before any run folder
+
+
+# ----- continuing a column: its Adam state and beta go on (issue 20.4) --------------------------------------------
+def first_adam_step(monkeypatch) -> dict:
+    """Records the optimizer's state and lr just before its first step() of the next run."""
+    seen, real_step = {}, torch.optim.Adam.step
+
+    def step(self, *a, **k):
+        if not seen:
+            seen["lr"] = self.param_groups[0]["lr"]
+            seen["state"] = [{k: v.clone() for k, v in self.state[p].items()} for p in self.param_groups[0]["params"]]
+        return real_step(self, *a, **k)
+    monkeypatch.setattr(torch.optim.Adam, "step", step)
+    return seen
+
+
+def test_a_continued_column_continues_its_adam_state_and_beta_unless_reset(base_run, monkeypatch):
+    latest = f"{base_run['run_dir']}/latest.pt"
+    parent = load_checkpoint(latest)
+    parent_state = parent["optimizer"]["state"]
+    assert parent["kl_coeff"] != 0.5  # the parent's beta moved from --kl-coeff: a continued beta is visible
+    one_update = {**TINY, "total_timesteps": 64, "learning_rate": 1e-4}  # the parent ran at 5e-5
+    seen = first_adam_step(monkeypatch)
+    continued = train(Args(**one_update, exp_name="continued", init_checkpoint=latest))
+    # the first update's first Adam step starts from the parent's moments and step count, at this run's lr
+    assert seen["lr"] == 1e-4 and len(seen["state"]) == len(parent_state)
+    for i, state in enumerate(seen["state"]):
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(state[key].cpu(), parent_state[i][key]), (i, key)
+    ckpt = load_checkpoint(Path(continued["run_dir"]) / "latest.pt")
+    assert float(ckpt["optimizer"]["state"][0]["step"]) == float(parent_state[0]["step"]) + 4  # 2 epochs x 2
+    update1 = [r for r in read_records(continued["run_dir"]) if "losses/loss" in r][0]
+    assert update1["ppo/kl_coeff"] == parent["kl_coeff"] and update1["charts/learning_rate"] == 1e-4
+    assert ckpt["lineage"]["optimizer_and_kl_coeff"] == "continued"
+    assert ckpt["lineage"]["kl_coeff_start"] == parent["kl_coeff"]
+    # --reset-optimizer: the old behaviour, a fresh Adam and beta = --kl-coeff
+    seen.clear()
+    reset = train(Args(**one_update, exp_name="reset", init_checkpoint=latest, reset_optimizer=True))
+    assert seen["state"] == [{} for _ in parent_state]  # no moments before the first step
+    ckpt = load_checkpoint(Path(reset["run_dir"]) / "latest.pt")
+    assert float(ckpt["optimizer"]["state"][0]["step"]) == 4
+    assert [r for r in read_records(reset["run_dir"]) if "losses/loss" in r][0]["ppo/kl_coeff"] == 0.5
+    assert ckpt["lineage"]["optimizer_and_kl_coeff"] == "reset" and ckpt["args"]["reset_optimizer"] is True
+    assert json.loads((Path(reset["run_dir"]) / "args.json").read_text())["reset_optimizer"] is True
+
+
+def test_a_continued_adam_state_must_belong_to_the_columns_parameters(base_run):
+    parent = load_checkpoint(f"{base_run['run_dir']}/latest.pt")
+    wrong_shape = {**parent, "optimizer": {**parent["optimizer"], "state": {
+        **parent["optimizer"]["state"], 0: {**parent["optimizer"]["state"][0], "exp_avg": torch.zeros(3)}}}}
+    no_optimizer = {k: v for k, v in parent.items() if k != "optimizer"}
+    for name, ckpt, field in (("wrong_shape.pt", wrong_shape, "optimizer.state.0.exp_avg"),
+                              ("no_optimizer.pt", no_optimizer, "field 'optimizer' missing")):
+        torch.save(ckpt, name)
+        with pytest.raises(SystemExit) as refused:
+            train(Args(**TINY, init_checkpoint=name))
+        message = str(refused.value)
+        assert message.startswith(f"error: --init-checkpoint {name}: ") and "\n" not in message, message
+        assert field in message and "--reset-optimizer" in message, message
+    assert not Path("runs").exists()  # refused before a run folder (or any step) was made
+
+
+def test_pnn_normal_adds_a_column_with_a_fresh_adam_on_the_normal_game(base_run):
+    latest = f"{base_run['run_dir']}/latest.pt"
+    summary = train(Args(**{**TINY, "total_timesteps": 64}, exp_name="pnn_normal", init_checkpoint=latest,
+                         add_column=True))
+    assert summary["mode"] == "pnn_normal" and summary["column"] == 2 and summary["frozen_columns_unchanged"]
+    ckpt = load_checkpoint(Path(summary["run_dir"]) / "latest.pt")
+    assert ckpt["mode"] == "pnn_normal" and ckpt["model"]["architecture"]["num_columns"] == 2
+    lineage = ckpt["lineage"]
+    assert lineage["mode"] == "pnn_normal" and lineage["memento_buffer"] is None
+    assert lineage["parent_checkpoint"] == latest
+    assert lineage["optimizer_and_kl_coeff"] == "new" and lineage["kl_coeff_start"] == 0.5
+    assert float(ckpt["optimizer"]["state"][0]["step"]) == 4  # a fresh Adam over the new column's parameters only
+    assert len(ckpt["optimizer"]["param_groups"][0]["params"]) == len(
+        list(PNN.from_checkpoint(ckpt).trainable_parameters()))
+    assert json.loads((Path(summary["run_dir"]) / "args.json").read_text())["add_column"] is True
+    with pytest.raises(SystemExit, match=r"^error: --add-column needs --init-checkpoint"):
+        train(Args(**TINY, add_column=True))
+
+
+# ----- candidate checkpoints and the plateau rule in a real run ---------------------------------------------------
+MINATAR = dict(env_id="MinAtar/Breakout-v1", num_envs=4, num_steps=32, num_minibatches=2, update_epochs=1,
+               wandb_mode="disabled", save_every_updates=1, score_window_episodes=2)
+
+
+def test_candidates_are_full_checkpoints_at_each_boundary_and_start_a_continued_run():
+    summary = train(Args(**MINATAR, total_timesteps=640, run_name="cand", candidate_every_steps=256))
+    run_dir = Path(summary["run_dir"])
+    names = ["candidates/step_000000256.pt", "candidates/step_000000512.pt"]
+    assert sorted(str(p.relative_to(run_dir)) for p in (run_dir / "candidates").iterdir()) == names
+    state = load_checkpoint(run_dir / "latest.pt")["train_state"]
+    assert [c["path"] for c in state["candidates"]] == names
+    assert summary["candidates"] == [str(run_dir / n) for n in names]
+    candidate = load_checkpoint(run_dir / names[1])
+    assert candidate["global_step"] == 512 and {"optimizer", "kl_coeff", "lineage", "args"} <= candidate.keys()
+    assert candidate["env_states"] is None  # a start for a new stage, not a resume point
+    continued = train(Args(**{**MINATAR, "env_id": None}, total_timesteps=128, run_name="from_cand",
+                           init_checkpoint=str(run_dir / names[1])))
+    assert load_checkpoint(Path(continued["run_dir"]) / "latest.pt")["lineage"]["optimizer_and_kl_coeff"] == "continued"
+    # 0 (the default): every --plateau-window-steps; -1: none
+    every_window = train(Args(**MINATAR, total_timesteps=384, run_name="w", plateau_window_steps=128))
+    assert [c["global_step"] for c in load_checkpoint(Path(every_window["run_dir"]) / "latest.pt")["train_state"][
+        "candidates"]] == [128, 256, 384]
+    train(Args(**MINATAR, total_timesteps=256, run_name="none", plateau_window_steps=128, candidate_every_steps=-1))
+    assert not Path("runs/none/candidates").exists()
+
+
+def test_the_plateau_rule_runs_on_the_runs_per_game_scores(capsys):
+    # a bar of +10000% per window: every check that counts passes, so the second such check in a row is the plateau
+    summary = train(Args(**MINATAR, total_timesteps=1290, run_name="plateau", plateau_window_steps=256,
+                         plateau_min_games=2, plateau_min_improvement=100.0, candidate_every_steps=-1))
+    state = load_checkpoint(Path(summary["run_dir"]) / "latest.pt")["train_state"]
+    games = [r for r in read_records(summary["run_dir"]) if "charts/game_score" in r]
+    # every finished game, with the step it ended at, is the rule's input
+    assert state["game_steps"] == [r["global_step"] for r in games] and len(games) == state["episodes"] > 0
+    assert state["game_scores"] == [r["charts/game_score"] for r in games]
+    checks = state["plateau_checks"]
+    assert [c["boundary_step"] for c in checks] == [512, 768, 1024, 1280]  # from the second window on
+    for c in checks:  # each recorded check is the rule applied to the stored games
+        assert c == dataclasses.asdict(ppo_pnn_memento.plateau_check(state["game_steps"], state["game_scores"],
+                                                                     c["boundary_step"], 256, 2, 100.0))
+    assert all(c["passed"] is not False for c in checks)
+    first_pair = next(b["boundary_step"] for a, b in zip(checks, checks[1:]) if a["passed"] and b["passed"])
+    assert summary["plateau_step"] == first_pair  # the update that ends at that boundary (256 = 2 updates)
+    logged = [r for r in read_records(summary["run_dir"]) if "plateau/boundary_step" in r]
+    assert [r["plateau/boundary_step"] for r in logged] == [512, 768, 1024, 1280]
+    out = capsys.readouterr().out
+    assert "1,280 of 1,290 agent steps: the budget rounds down to whole updates of 128" in out
+    assert f"plateau detected at step {first_pair:,}" in out

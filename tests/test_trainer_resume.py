@@ -20,9 +20,11 @@ from ppo_pnn_memento import Args, resume_args, train
 ROOT = Path(__file__).resolve().parents[1]
 GAME = "BreakoutNoFrameskip-v4"
 # 2 envs x 32 steps per update; games capped at 300 frames, so that the resumed updates contain real resets that
-# draw seeded no-ops; one torch thread, so that a subprocess computes exactly what this process does
+# draw seeded no-ops; one torch thread, so that a subprocess computes exactly what this process does; a plateau
+# check and a candidate checkpoint at every update (64 agent steps), so that the resumed ones are compared too
 TINY = dict(env_id=GAME, num_envs=2, num_steps=32, num_minibatches=2, update_epochs=2, max_episode_frames=300,
-            wandb_mode="disabled", save_every_updates=1, torch_threads=1)
+            wandb_mode="disabled", save_every_updates=1, torch_threads=1, plateau_window_steps=64,
+            plateau_min_games=2, candidate_every_steps=64)
 LOSSES = ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/loss")
 
 
@@ -61,6 +63,12 @@ def assert_reproduces(run_dir, uninterrupted, up_to_step):
     assert update_steps == sorted(set(update_steps)), update_steps  # each update once, in order
     assert without_timing(records, up_to_step) == without_timing(uninterrupted, up_to_step)
     assert records[-1]["global_step"] == up_to_step
+    assert any("plateau/boundary_step" in r for r in records)  # the plateau checks were compared too
+    # one candidate checkpoint per update, each listed once, none lost or left over from the interrupted session
+    names = [f"candidates/step_{step:09d}.pt" for step in update_steps]
+    state = load_checkpoint(Path(run_dir) / "latest.pt")["train_state"]
+    assert [c["path"] for c in state["candidates"]] == names
+    assert sorted(f"candidates/{p.name}" for p in (Path(run_dir) / "candidates").iterdir()) == names
 
 
 # ----- which flags a resume may change --------------------------------------------------------------------------
@@ -70,6 +78,12 @@ def test_resume_takes_the_runs_flags_and_only_the_changes_a_resume_may_make():
     assert args.total_timesteps == 192 and args.wandb_group == "g"  # allowed changes applied
     assert args.learning_rate == 1e-3 and args.num_envs == 2  # the default and an unchanged value keep the run's
     assert args.resume == "runs/r/latest.pt"
+    # the plateau rule's flags and the candidates' cadence may change; how the run started may not
+    changed = resume_args(Args(resume="runs/r/latest.pt", plateau_min_games=50, plateau_min_improvement=0.1,
+                               candidate_every_steps=-1), saved)
+    assert (changed.plateau_min_games, changed.plateau_min_improvement, changed.candidate_every_steps) == (50, 0.1, -1)
+    with pytest.raises(SystemExit, match="--reset-optimizer is True"):
+        resume_args(Args(resume="runs/r/latest.pt", reset_optimizer=True), saved)
     with pytest.raises(SystemExit) as refused:
         resume_args(Args(resume="runs/r/latest.pt", learning_rate=2.5e-4), saved)
     message = str(refused.value)
@@ -136,10 +150,11 @@ trainer.train(tyro.cli(trainer.Args, args=sys.argv[1:]))
 """
 
 
-def test_kill_9_mid_update_then_resume_writes_each_record_once(uninterrupted):
+def test_kill_9_mid_update_then_resume_writes_each_record_once(uninterrupted, capsys):
     flags = ["--env-id", GAME, "--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2", "--update-epochs",
              "2", "--max-episode-frames", "300", "--wandb-mode", "disabled", "--torch-threads", "1",
-             "--total-timesteps", "256", "--save-every-updates", "2", "--run-name", "killed"]
+             "--total-timesteps", "256", "--save-every-updates", "2", "--run-name", "killed",
+             "--plateau-window-steps", "64", "--plateau-min-games", "2", "--candidate-every-steps", "64"]
     run = subprocess.Popen([sys.executable, "-c", HANG_IN_UPDATE_4, *flags], env={**os.environ, "PYTHONPATH": str(ROOT)},
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -154,5 +169,7 @@ def test_kill_9_mid_update_then_resume_writes_each_record_once(uninterrupted):
     assert ckpt["update"] == 2 and ckpt["global_step"] == 128
     updates_logged = [r["global_step"] for r in read_records("runs/killed") if "losses/loss" in r]
     assert updates_logged == [64, 128, 192]  # update 3 was logged after the last latest.pt: it is run again
+    assert Path("runs/killed/candidates/step_000000192.pt").exists()  # and wrote a candidate that latest.pt lacks
     train(Args(resume="runs/killed/latest.pt"))
+    assert "deleted 1 candidate checkpoint(s) past step 128 (candidates/step_000000192.pt" in capsys.readouterr().out
     assert_reproduces("runs/killed", uninterrupted, 256)

@@ -1,0 +1,59 @@
+"""cli.py — --help in sections for the stage scripts, with their flags kept flat (tyro).
+
+A script's Args stays one flat dataclass (what code and tests construct); `sectioned(Args, ...)` builds the
+dataclass tyro parses: one nested dataclass per section (a --help group, no flag prefix), each field with its
+docstring as help, the given metavar, and for a flag whose unset value is a sentinel (None) a line saying what
+happens then instead of "(default: None)". `flatten` turns the parsed sections back into the flat fields.
+"""
+
+from __future__ import annotations
+
+import ast
+import inspect
+import typing
+from dataclasses import MISSING, asdict, field, fields, make_dataclass
+from typing import Annotated
+
+import tyro
+
+
+def field_docstrings(cls) -> dict[str, str]:
+    """The docstring under each field of a dataclass (what tyro shows as help), read from its source."""
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    return {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}
+
+
+def sectioned(cls, sections: dict[str, tuple[str, str]], unset: dict[str, str] | None = None,
+              metavars: dict[str, str] | None = None, required: tuple[str, ...] = ()) -> type:
+    """`sections` maps the first field of each section to (group name, title); `unset` a field to what its unset
+    value does; `required` fields are shown (and parsed) as required, without a default."""
+    unset, metavars = unset or {}, metavars or {}
+    hints, docs = typing.get_type_hints(cls, include_extras=True), field_docstrings(cls)
+    groups: dict[str, tuple[str, list]] = {}
+    for f in fields(cls):
+        if f.name in sections:
+            groups[sections[f.name][0]] = (sections[f.name][1], [])
+        hint = f"(default: {unset[f.name]})" if f.name in unset else None
+        marker = tyro.conf.arg(help=docs.get(f.name, ""), metavar=metavars.get(f.name), help_behavior_hint=hint)
+        if f.name in required:  # required: the type without its None, and no default
+            kind = next(t for t in typing.get_args(hints[f.name]) if t is not type(None))
+            list(groups.values())[-1][1].append((f.name, Annotated[kind, marker]))
+            continue
+        default = field(default=f.default) if f.default is not MISSING else field(default_factory=f.default_factory)
+        list(groups.values())[-1][1].append((f.name, Annotated[hints[f.name], marker], default))
+    parts = []
+    for name, (title, section_fields) in groups.items():
+        section_fields.sort(key=lambda x: len(x) == 3)  # fields without a default first (dataclass rule)
+        section = make_dataclass(name, section_fields)
+        section.__doc__ = title
+        kind = Annotated[section, tyro.conf.OmitArgPrefixes]
+        has_required = any(len(x) == 2 for x in section_fields)
+        parts.append((name, kind) if has_required else (name, kind, field(default_factory=section)))
+    parts.sort(key=lambda x: len(x) == 3)
+    return make_dataclass(cls.__module__, parts)
+
+
+def flatten(parsed) -> dict:
+    """The flat field values of a parsed `sectioned` dataclass."""
+    return {k: v for section in asdict(parsed).values() for k, v in section.items()}

@@ -1,0 +1,89 @@
+"""stats.py: IQM as scipy's trim_mean, the stratified bootstrap CI's coverage of a known mean (Monte Carlo), the
+probability of improvement (ties 1/2), std ddof 1 and None for one value."""
+
+import numpy as np
+import pytest
+from scipy.stats import trim_mean
+
+import stats
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 7, 8, 11, 101])
+def test_iqm_is_scipys_25_percent_trimmed_mean(n):
+    x = np.random.default_rng(n).exponential(size=n)
+    assert stats.iqm(x) == pytest.approx(trim_mean(x, 0.25), rel=1e-12)
+    stack = np.random.default_rng(n + 1).normal(size=(6, n))
+    assert np.allclose(stats.iqm(stack, axis=-1), trim_mean(stack, 0.25, axis=-1))
+
+
+def test_iqm_ignores_the_outer_quartiles():
+    assert stats.iqm([0, 1, 2, 3, 4, 5, 6, 1000]) == pytest.approx(3.5)  # cuts 2 at each end: mean of 2..5
+
+
+def test_std_is_ddof_1_and_none_for_one_value():
+    assert stats.std_ddof1([1.0, 2.0, 4.0]) == pytest.approx(np.std([1.0, 2.0, 4.0], ddof=1))
+    assert stats.std_ddof1([3.0]) is None and stats.std_ddof1([]) is None
+
+
+def coverage(make_runs, repeats: int, resamples: int = 400) -> float:
+    hits = 0
+    for i in range(repeats):
+        e = stats.estimate([make_runs(np.random.default_rng(10_000 + i))], stats.mean, resamples, seed=i)
+        hits += e.ci_low <= 0.0 <= e.ci_high
+    return hits / repeats
+
+
+def test_ci_covers_the_true_mean_of_games_about_95_percent_of_the_time():
+    # one seed, 100 games from a skewed distribution of mean 0: only the games level of the bootstrap is at work
+    # (a bootstrap that resampled seeds only would give a zero-width CI here: coverage 0)
+    rate = coverage(lambda rng: [rng.exponential(size=100) - 1.0], repeats=200)
+    assert 0.89 <= rate <= 0.99, rate
+
+
+def test_ci_covers_the_true_mean_when_seeds_differ():
+    # 10 seeds whose own means spread with sd 1, 20 games each (sd 1): most of the uncertainty is between seeds,
+    # which a bootstrap over the pooled games alone would miss (its coverage here is 0.39)
+    rate = coverage(lambda rng: [rng.normal(m, 1.0, 20) for m in rng.normal(0.0, 1.0, 10)], repeats=200)
+    assert 0.86 <= rate <= 0.99, rate
+
+
+def test_estimate_is_reproducible_and_counts_runs_and_games():
+    runs = [np.arange(10.0), np.arange(5.0, 12.0)]  # ragged: 10 and 7 games
+    a, b = stats.estimate([runs], stats.iqm, 300, seed=3), stats.estimate([runs], stats.iqm, 300, seed=3)
+    assert a == b and (a.n_runs, a.n_games) == (2, 17)
+    assert a.value == pytest.approx(trim_mean(np.concatenate(runs), 0.25))
+    assert a.ci_low <= a.value <= a.ci_high
+    assert stats.estimate([runs], stats.iqm, 300, seed=4) != a
+
+
+def test_stratified_resample_keeps_each_task_its_runs():
+    # task 1 scores are all 0, task 2 all 100: every resample holds 3 x 2 zeros and 2 x 4 hundreds
+    tasks = [[np.zeros(2)] * 3, [np.full(4, 100.0)] * 2]
+    boot = stats.resample(tasks, 50, np.random.default_rng(0))
+    assert boot.shape == (50, 14) and ((boot == 0).sum(1) == 6).all() and ((boot == 100).sum(1) == 8).all()
+
+
+def test_probability_of_improvement():
+    rng = np.random.default_rng(0)
+    runs = [rng.normal(size=40) for _ in range(3)]
+    same = stats.probability_of_improvement(runs, runs, 500)
+    assert same.value == 0.5 and same.ci_low < 0.5 < same.ci_high
+    apart = stats.probability_of_improvement([r + 100 for r in runs], runs, 500)
+    assert (apart.value, apart.ci_low, apart.ci_high) == (1.0, 1.0, 1.0)
+    assert stats.probability_of_improvement(runs, [r + 100 for r in runs], 500).value == 0.0
+    # ties count 1/2: against the brute-force pair count on integer scores
+    x, y = rng.integers(0, 4, 30).astype(float), rng.integers(0, 4, 25).astype(float)
+    brute = np.mean((x[:, None] > y[None]) + 0.5 * (x[:, None] == y[None]))
+    e = stats.probability_of_improvement([x[:15], x[15:]], [y], 300)
+    assert e.value == pytest.approx(brute) and e.ci_low <= e.value <= e.ci_high
+    # the fast per-row count of the bootstrap equals the pair count row by row
+    bx, by = rng.integers(0, 6, (20, 9)).astype(float), rng.integers(0, 6, (20, 7)).astype(float)
+    values = np.unique(np.concatenate([bx.ravel(), by.ravel()]))
+    assert np.allclose(stats._prob_greater_rows(bx, by, values), [stats.prob_greater(a, b) for a, b in zip(bx, by)])
+
+
+def test_bad_scores_are_a_clear_error():
+    with pytest.raises(ValueError, match="at least one run"):
+        stats.estimate([[]])
+    with pytest.raises(ValueError, match="finite"):
+        stats.estimate([[np.array([1.0, np.nan])]])

@@ -247,13 +247,22 @@ class _Config:
 class _Game:
     """One emulator plus its episode bookkeeping (an episode = a whole game, all lives)."""
 
-    __slots__ = ("ale", "actions", "noop_rng", "memento_rng", "lives", "episode_return", "start_game_score",
-                 "agent_step", "frame", "start_frame")
+    __slots__ = ("ale", "pristine", "actions", "noop_rng", "memento_rng", "lives", "episode_return",
+                 "start_game_score", "agent_step", "frame", "start_frame")
 
-    def __init__(self, rom_path: str, seed: int, env_index: int):
-        # per-env streams from (seed, env index): ALE seed, no-op counts, Memento start-state sampling
+    def __init__(self, rom_path: str, seed: int, env_index: int, ale: ale_py.ALEInterface | None = None,
+                 pristine: ale_py.ALEState | None = None):
+        # per-env streams from (seed, env index): ALE seed, no-op counts, Memento start-state sampling. A reseed
+        # keeps the emulator (`ale`, rewound to its `pristine` state as loaded, so that its states' bytes do not
+        # depend on the games it played before): a new one costs ~0.4 s (loadROM), and with
+        # repeat_action_probability 0 its RNG plays no part in a game (the no-ops come from noop_rng)
         ss_ale, ss_noop, ss_mem = np.random.SeedSequence([int(seed), int(env_index)]).spawn(3)
-        self.ale = _new_ale(rom_path, int(ss_ale.generate_state(1)[0]))
+        if ale is None:
+            ale = _new_ale(rom_path, int(ss_ale.generate_state(1)[0]))
+            pristine = ale.cloneState(include_rng=True)
+        else:
+            ale.restoreState(pristine)
+        self.ale, self.pristine = ale, pristine
         self.actions = self.ale.getMinimalActionSet()
         self.noop_rng = np.random.Generator(np.random.PCG64(ss_noop))
         self.memento_rng = np.random.Generator(np.random.PCG64(ss_mem))
@@ -282,7 +291,9 @@ class _Block:
         self.seed(cfg.seed)
 
     def seed(self, seed: int) -> None:
-        self.games = [_Game(self.cfg.rom_path, seed, i) for i in range(self.lo, self.hi)]
+        reused = [(g.ale, g.pristine) for g in getattr(self, "games", [])]
+        self.games = [_Game(self.cfg.rom_path, seed, i, *(reused[i - self.lo] if reused else ()))
+                      for i in range(self.lo, self.hi)]
         h, w = self.games[0].ale.getScreenDims()
         if self.fb0.shape != (h, w):
             self.fb0, self.fb1 = np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)

@@ -920,7 +920,7 @@ def plot_whole_games(path: Path, items: list[tuple[str, dict, dict]]) -> None:
             ax.errorbar([q["value"]], [i], xerr=[[q["value"] - q["ci95"][0]], [q["ci95"][1] - q["value"]]],
                         fmt="o", color="tab:red", ms=5, capsize=3, label="IQM, 95% CI" if i == 1 else None)
         ax.set_xlabel("game score of a whole game")
-        ax.set_title(f"{label}: {game_name(h['env_id'])}, whole games (box: quartiles and median)", fontsize=10)
+        ax.set_title(f"{label}: {game_name(h['env_id'])}, whole games\n(box: quartiles and median)", fontsize=10)
         ax.legend(loc="lower right", fontsize=7)
         ax.grid(alpha=0.3, axis="x")
     fig.tight_layout()

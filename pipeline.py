@@ -36,6 +36,13 @@ and outputs, and the code (git commit, dirty tree, each script's sha256) it ran 
 continues: done stages whose files still match are skipped, an interrupted training run is resumed (--resume
 <run>/latest.pt) unless its input files changed, an interrupted evaluation restarts. Ctrl-C forwards one SIGINT to
 each running stage (they finish cleanly and write what they have) and exits 130.
+
+--launcher submitit-local / slurm runs each stage as a submitit job instead (stage_jobs.py): on this machine, or on
+SLURM through sbatch with the --slurm-train / --slurm-eval resources (a training job on several GPUs runs the trainer
+under torchrun). Stages still wait for their inputs here; pipeline.json also records each stage's job (id, state,
+submitit's logs); a rerun waits for the jobs that a killed pipeline left running; a training job stopped by the
+scheduler's time-limit signal is resubmitted and resumes; Ctrl-C stops every job once. --env-ids A B C runs one
+pipeline per game side by side (sweep.py).
 """
 
 from __future__ import annotations
@@ -52,11 +59,14 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import tyro
+
+import stage_jobs
 
 ROOT = Path(__file__).resolve().parent
 TRAINER = ROOT / "ppo_pnn_memento.py"
@@ -68,7 +78,8 @@ REPORT = ROOT / "report.py"
 FORMAT_VERSION = 1
 # the code a stage runs: pipeline.json records each file's sha256 (with the git commit) beside its results
 CODE_FILES = ("pipeline.py", "ppo_pnn_memento.py", "evaluate_memento_buffer.py", "select_checkpoint.py",
-              "column_selector.py", "memento_env.py", "pnn.py", "stats.py", "report.py")
+              "column_selector.py", "memento_env.py", "pnn.py", "stats.py", "report.py",
+              "stage_jobs.py", "sweep.py")
 # the agents of the whole-game test, in table order (report.py's names)
 WHOLE_GAME_AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "memento_pnn_score",
                      "memento_pnn_learned")
@@ -125,6 +136,23 @@ class Args:
     not made yet, it shows the path of that context's first seed (and says so)"""
     report: bool = True
     """run report.py on the pipeline folder once every stage is done"""
+    launcher: Literal["local", "submitit-local", "slurm"] = "local"
+    """how the stages run: local = subprocesses of this command; submitit-local = each stage a submitit job on this
+    machine (the SLURM path, without SLURM); slurm = each stage a SLURM job (sbatch through submitit) with the
+    --slurm-train / --slurm-eval resources. Stages wait for their inputs as with local, pipeline.json records each
+    job, a rerun waits for the jobs the last invocation left running, Ctrl-C stops the jobs; --parallel bounds the
+    jobs queued or running at once"""
+    slurm_train: stage_jobs.Resources = field(default_factory=stage_jobs.train_resources)
+    """SLURM resources of each training stage (--launcher slurm)"""
+    slurm_eval: stage_jobs.Resources = field(default_factory=stage_jobs.eval_resources)
+    """SLURM resources of every other stage: selection, buffer evaluation, stack, probe, whole games (--launcher
+    slurm)"""
+    env_ids: tuple[str, ...] = ()
+    """a sweep (sweep.py): one pipeline per game in <out>/<game>, with every other flag as given, then report.py over
+    <out> writes one combined table; replaces --env-id"""
+    games_at_once: int = 0
+    """with --env-ids: the games whose pipelines run at the same time (0: one with --launcher local, whose stages
+    share this machine; all of them with a submitit launcher)"""
 
 
 @dataclass(frozen=True)
@@ -260,6 +288,19 @@ def check_args(args: Args) -> None:
     if args.buffer_seed == args.select_seed:
         raise PipelineError(f"--select-seed {args.select_seed}: is also --buffer-seed, expected another seed (the "
                             f"selection games must not be the buffer's)")
+    for flag, res, most_gpus in (("--slurm-train", args.slurm_train, None), ("--slurm-eval", args.slurm_eval, 1)):
+        problem = stage_jobs.check_resources(flag, res, most_gpus)
+        if problem is not None:
+            raise PipelineError(problem)
+    if args.launcher == "slurm" and not args.dry_run:
+        missing = [c for c in ("sbatch", "srun", "sacct", "scancel") if shutil.which(c) is None]
+        if missing:
+            raise PipelineError(f"--launcher slurm: {', '.join(missing)} not found on PATH, expected a SLURM login "
+                                f"node (--dry-run prints the jobs; --launcher submitit-local runs them here)")
+    if args.games_at_once < 0:
+        raise PipelineError(f"--games-at-once {args.games_at_once}: expected >= 0")
+    if len(set(args.env_ids)) != len(args.env_ids) or not all(args.env_ids):
+        raise PipelineError(f"--env-ids {' '.join(args.env_ids)}: expected distinct, non-empty game ids")
 
 
 def default_out(env_id: str) -> str:
@@ -343,6 +384,8 @@ class Pipeline:
                                 "probe_games": [args.probe_seed + 1000 * k for k in range(args.contexts)]}
         cpus = os.cpu_count() or 1
         self.threads = max(1, cpus // args.parallel) if args.parallel > 1 else None  # per stage, when several run
+        if args.launcher == "slurm":
+            self.threads = None  # each job has CPUs of its own (--slurm-train.cpus / --slurm-eval.cpus)
         for s in self.stages:
             self.record["stages"].setdefault(s.name, {"status": "pending", "starts": 0, "wall_s": 0.0,
                                                       "attempts": []})
@@ -541,6 +584,8 @@ class Pipeline:
         for stage in self.stages:
             action, cmd = self.decide(stage)
             self.print_command(stage, "would skip (done)" if action == "skip" else f"would {action}", cmd)
+            if self.args.launcher == "slurm" and action != "skip":
+                self.print_job_plan(stage, cmd)
         if self.assumed:
             print("# paths of stages after a best-seed choice assume the first seed of that context: "
                   + ", ".join(f"{c}: {n}" for c, n in self.assumed.items()) + " (chosen after the runs: context 1 by "
@@ -548,6 +593,8 @@ class Pipeline:
 
     # ---- real run
     def run(self) -> int:
+        if self.args.launcher != "local":
+            return self.run_jobs()
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "logs").mkdir(exist_ok=True)
         (self.out / "buffers").mkdir(exist_ok=True)
@@ -577,20 +624,13 @@ class Pipeline:
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             while True:
-                if not interrupts:
-                    for stage in self.stages:
-                        if len(running) >= self.args.parallel:
-                            break
-                        r = self.rec(stage.name)
-                        if (stage.name in running or r["status"] != "pending" or stage.name in actions
-                                or not all(self.rec(d)["status"] == "done" for d in stage.deps)):
-                            continue
-                        started = self.launch(stage, actions)
-                        if started is not None:
-                            running[stage.name] = started
-                            if interrupts:  # the signal came while it was starting: it gets it too
-                                os.killpg(started[0].pid, signal.SIGINT)
-                            break  # re-check the signal and the slots before the next start
+                while not interrupts and (stage := self.ready_stage(running, actions)) is not None:
+                    started = self.launch(stage, actions)
+                    if started is not None:
+                        running[stage.name] = started
+                        if interrupts:  # the signal came while it was starting: it gets it too
+                            os.killpg(started[0].pid, signal.SIGINT)
+                        break  # re-check the signal and the slots before the next start
                 if not running:
                     break
                 for name, (proc, reader, t0) in list(running.items()):
@@ -608,6 +648,190 @@ class Pipeline:
                 proc.wait()
                 reader.join()
         return self.summary(actions, bool(interrupts))
+
+    # ---- the stages as submitit jobs (--launcher submitit-local / slurm)
+    def resources_of(self, stage: Stage) -> stage_jobs.Resources:
+        return self.args.slurm_train if stage.kind == "train" else self.args.slurm_eval
+
+    def job_command(self, stage: Stage, cmd: list[str]) -> list[str]:
+        """What the job runs: the stage's command, under torchrun for a training job on several GPUs."""
+        gpus = self.args.slurm_train.gpus
+        if self.args.launcher == "slurm" and stage.kind == "train" and gpus > 1:
+            return [*stage_jobs.torchrun_command(cmd[0], gpus), *cmd[1:]]
+        return cmd
+
+    def job_name(self, stage: Stage) -> str:
+        return f"{self.args.env_id.replace('/', '_')}:{stage.name}"
+
+    def describe_resources(self, stage: Stage) -> str:
+        res = self.resources_of(stage)
+        return (f"partition {res.partition or '(default)'}, account {res.account or '(default)'}, "
+                f"{res.time_min} min, {res.cpus} CPUs, {res.gpus} GPUs, mem {res.mem or '(default)'}")
+
+    def print_job_plan(self, stage: Stage, cmd: list[str]) -> None:
+        """--dry-run with --launcher slurm: the job's resources as sbatch flags, and its command if it differs."""
+        flags = stage_jobs.sbatch_flags(self.resources_of(stage), self.job_name(stage), self.out / "submitit")
+        print(f"    [{stage.name}] slurm {stage.kind} job: {self.describe_resources(stage)}; sbatch {' '.join(flags)}",
+              flush=True)
+        job = self.job_command(stage, cmd)
+        if job != cmd:
+            print(f"    [{stage.name}] job command: cd {shlex.quote(str(self.out))} && {shlex.join(job)}", flush=True)
+
+    def submit_job(self, stage: Stage, actions: dict[str, str]) -> dict | None:
+        prepared = self.prepare(stage, actions)
+        if prepared is None:
+            return None
+        action, cmd = prepared
+        r = self.rec(stage.name)
+        if stage.kind == "train":  # where this attempt starts: a stop by the scheduler resubmits it if it got further
+            latest = self.out / "runs" / stage.name / "latest.pt"
+            r["attempts"][-1]["start_step"] = read_train_state(latest)["global_step"] if action == "resume" else 0
+        job_cmd = self.job_command(stage, cmd)
+        log = self.out / r["log"]
+        with open(log, "a") as f:
+            f.write(f"# {now()} {action} as a {self.args.launcher} job: cd {shlex.quote(str(self.out))} && "
+                    f"{shlex.join(job_cmd)}\n")
+        offset = log.stat().st_size  # the driver echoes the log from here: the job's own lines
+        try:
+            job = stage_jobs.submit(self.args.launcher, self.out.resolve() / "submitit", self.resources_of(stage),
+                                    self.job_name(stage), job_cmd, self.out.resolve(), log.resolve())
+        except Exception as e:  # sbatch refused it (a partition or account that does not exist, a full queue)
+            actions[stage.name] = "failed"
+            self.finish_record(stage, "failed", f"the job was not submitted: {' '.join(str(e).split())[:500]}")
+            return None
+        rel = lambda p: str(Path(p).resolve().relative_to(self.out.resolve()))  # noqa: E731
+        r["job"] = {"launcher": self.args.launcher, "id": job.job_id, "state": job.state(),
+                    "name": self.job_name(stage), "command": shlex.join(job_cmd), "stdout": rel(job.stdout),
+                    "stderr": rel(job.stderr), "submitted_at": now(),
+                    "resources": dataclasses.asdict(self.resources_of(stage)) if self.args.launcher == "slurm"
+                    else None}
+        r["attempts"][-1]["job_id"] = job.job_id
+        self.save()
+        where = f" ({self.describe_resources(stage)})" if self.args.launcher == "slurm" else ""
+        print(f"==> [{stage.name}] job {job.job_id} submitted{where}", flush=True)
+        return {"job": job, "t0": time.time(), "log": log, "offset": offset}
+
+    def echo_log(self, name: str, run: dict, final: bool = False) -> None:
+        """Print what a job added to its stage's log since the last look, line by line as --launcher local does."""
+        try:
+            with open(run["log"], "rb") as f:
+                f.seek(run["offset"])
+                data = f.read()
+        except OSError:
+            return
+        end = len(data) if final else data.rfind(b"\n") + 1
+        for line in data[:end].decode(errors="replace").splitlines():
+            print(f"[{name}] {line}", flush=True)
+        run["offset"] += end
+
+    def finish_job(self, stage: Stage, run: dict, interrupted: bool, actions: dict[str, str]) -> None:
+        job, r = run["job"], self.rec(stage.name)
+        o = job.outcome()
+        wall_s = time.time() - run["t0"]
+        r["job"]["state"] = o.state
+        r["attempts"][-1].update({"job_state": o.state, "signals": o.signals})
+        logs = f"see {r['log']} and {r['job']['stderr']}"
+        if not interrupted and o.scheduler_stopped() and stage.kind == "train" and not training_finished(
+                self.out / "runs" / stage.name):
+            latest = self.out / "runs" / stage.name / "latest.pt"
+            step = read_train_state(latest)["global_step"] if latest.is_file() else 0
+            if step > r["attempts"][-1].get("start_step", 0):  # it got further: resubmit it, it resumes there
+                r["wall_s"] = round(r["wall_s"] + wall_s, 3)
+                r["attempts"][-1].update({"returncode": o.returncode, "wall_s": round(wall_s, 3)})
+                actions.pop(stage.name, None)
+                why = ", ".join(o.signals) or o.state
+                return self.finish_record(stage, "pending", f"job {job.job_id} was stopped by the scheduler ({why}: "
+                                                            f"its time limit or a preemption) at step {step}; "
+                                                            f"resubmitted, it resumes there")
+        if o.returncode is None:
+            failure = f"job {job.job_id} {o.problem}, state {o.state}; {logs}"
+        elif not interrupted and o.scheduler_stopped():
+            flag = "--slurm-train" if stage.kind == "train" else "--slurm-eval"
+            failure = (f"job {job.job_id} was stopped by the scheduler ({', '.join(o.signals) or o.state}) with exit "
+                       f"code {o.returncode} (raise {flag}.time-min if it was the time limit); {logs}")
+        else:
+            failure = f"exit code {o.returncode} in job {job.job_id}; {logs}"
+        self.finish(stage, o.returncode, wall_s, interrupted, failure=failure)
+
+    def run_jobs(self) -> int:
+        """run() with every stage a submitit job: the same order, records and checks. A job that the last invocation
+        left running (its pipeline was killed) is waited for, not started again; Ctrl-C stops every job once (the
+        trainer writes latest.pt), a second Ctrl-C aborts them."""
+        launcher = self.args.launcher
+        self.out.mkdir(parents=True, exist_ok=True)
+        for folder in ("logs", "buffers", "submitit"):
+            (self.out / folder).mkdir(exist_ok=True)
+        print(f"pipeline {self.out}: {len(self.stages)} stages, {self.args.parallel} {launcher} job(s) at a time"
+              + ("" if self.wandb_flags else " (the trainer has no --wandb-group: runs are not grouped in wandb)"),
+              flush=True)
+        running: dict[str, dict] = {}
+        actions: dict[str, str] = {}
+        for s in self.stages:
+            r = self.rec(s.name)
+            job = r.get("job") or {}
+            if r["status"] == "running" and job.get("launcher") == launcher:
+                found = stage_jobs.find_job(launcher, self.out.resolve() / "submitit", job["id"])
+                log = self.out / r["log"]
+                running[s.name] = {"job": found, "t0": time.time(), "log": log,
+                                   "offset": log.stat().st_size if log.is_file() else 0}
+                actions[s.name] = "resume" if r["attempts"] and r["attempts"][-1]["action"] == "resume" else "start"
+                print(f"==> [{s.name}] job {job['id']} of the last invocation ({found.state()}): waiting for it",
+                      flush=True)
+            elif r["status"] in ("running", "failed"):
+                r["status"] = "pending"
+        self.save()
+        actions.update(self.check_done_stages())
+        interrupts: list[int] = []
+        stops_sent = 0
+
+        def on_signal(signum, frame):
+            interrupts.append(signum)
+            print(f"\nstop requested: stopping {len(running)} job(s), waiting for them"
+                  + (" (Ctrl-C again aborts them)" if len(interrupts) == 1 else ""), file=sys.stderr, flush=True)
+
+        poll_s = 0.2 if launcher == "submitit-local" else 5.0  # sacct answers from a cache anyway
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            while True:
+                while stops_sent < len(interrupts):  # one stop per Ctrl-C and job, as --launcher local forwards
+                    for run in running.values():
+                        run["job"].stop()
+                    stops_sent += 1
+                while not interrupts and (stage := self.ready_stage(running, actions)) is not None:
+                    started = self.submit_job(stage, actions)
+                    if started is not None:
+                        running[stage.name] = started
+                        break  # re-check the signal and the slots before the next submission
+                if not running:
+                    break
+                for name, run in list(running.items()):
+                    self.echo_log(name, run)
+                    r = self.rec(name)
+                    if not run["job"].running():
+                        self.echo_log(name, run, final=True)
+                        del running[name]
+                        self.finish_job(self.by_name[name], run, bool(interrupts), actions)
+                    elif r["job"]["state"] != (state := run["job"].state()):
+                        r["job"]["state"] = state
+                        self.save()
+                stage_jobs.wait_a_little(poll_s, lambda: stops_sent < len(interrupts))
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+            if running:  # only after an error in this process: the jobs go on, and a rerun waits for them
+                still = ", ".join(f"{n} (job {run['job'].job_id})" for n, run in running.items())
+                print(f"warning: jobs still running: {still}; rerun the same command to wait for them",
+                      file=sys.stderr, flush=True)
+        return self.summary(actions, bool(interrupts))
+
+    def ready_stage(self, running: dict, actions: dict[str, str]) -> Stage | None:
+        """The first stage that may start now (either launcher): a slot is free, it is pending and was not handled in
+        this invocation yet, and every stage it reads from is done."""
+        if len(running) >= self.args.parallel:
+            return None
+        return next((s for s in self.stages if s.name not in running and s.name not in actions
+                     and self.rec(s.name)["status"] == "pending"
+                     and all(self.rec(d)["status"] == "done" for d in s.deps)), None)
 
     def check_done_stages(self) -> dict[str, str]:
         """Skip the done stages whose files still match pipeline.json; the others run again (stages in order)."""
@@ -628,7 +852,9 @@ class Pipeline:
                 r["status"] = "pending"
         return actions
 
-    def launch(self, stage: Stage, actions: dict[str, str]):
+    def prepare(self, stage: Stage, actions: dict[str, str]) -> tuple[str, list[str]] | None:
+        """A stage about to start (either launcher): its action and command, recorded in pipeline.json and printed;
+        None if it need not run (it failed to plan, or it had finished)."""
         r = self.rec(stage.name)
         try:
             action, cmd = self.decide(stage)
@@ -658,6 +884,14 @@ class Pipeline:
             (self.out / folder).mkdir(exist_ok=True)
         self.save()
         self.print_command(stage, f"{action} (start {r['starts']})", cmd)
+        return action, cmd
+
+    def launch(self, stage: Stage, actions: dict[str, str]):
+        prepared = self.prepare(stage, actions)
+        if prepared is None:
+            return None
+        action, cmd = prepared
+        r = self.rec(stage.name)
         log = open(self.out / r["log"], "a", buffering=1)
         log.write(f"# {now()} {action}: cd {shlex.quote(str(self.out))} && {shlex.join(cmd)}\n")
         # own process group: a terminal's Ctrl-C reaches only the pipeline, which forwards exactly one SIGINT
@@ -674,7 +908,10 @@ class Pipeline:
         reader.start()
         return proc, reader, time.time()
 
-    def finish(self, stage: Stage, returncode: int, wall_s: float, interrupted: bool) -> None:
+    def finish(self, stage: Stage, returncode: int | None, wall_s: float, interrupted: bool,
+               failure: str | None = None) -> None:
+        """Record how a stage ended, judged by its files (a training run) or its exit code and outputs; `failure`: a
+        job's own words for a failure (which job, and where its logs are)."""
         r = self.rec(stage.name)
         r["wall_s"] = round(r["wall_s"] + wall_s, 3)
         r["attempts"][-1].update({"returncode": returncode, "wall_s": round(wall_s, 3)})
@@ -695,7 +932,7 @@ class Pipeline:
         if interrupted:
             return self.finish_record(stage, "pending", f"interrupted (exit {returncode}); a rerun "
                                                         + ("resumes it" if stage.kind == "train" else "restarts it"))
-        self.finish_record(stage, "failed", f"exit code {returncode}, see {r['log']}")
+        self.finish_record(stage, "failed", failure or f"exit code {returncode}, see {r['log']}")
 
     def finish_record(self, stage: Stage, status: str, note: str | None = None) -> None:
         r = self.rec(stage.name)
@@ -833,12 +1070,25 @@ def check_stage_flags(args: Args) -> None:
                 parse(shlex.split(extra))
         except SystemExit:
             raise PipelineError(f"{flag} {extra!r}: not flags of {script}.py (run `python {script}.py --help`)") from None
+    gpus = args.slurm_train.gpus
+    if args.launcher == "slurm" and gpus > 1:  # torchrun ranks: the trainer's own split rule (README: torchrun)
+        with open(os.devnull, "w") as null, contextlib.redirect_stderr(null), contextlib.redirect_stdout(null):
+            t = ppo_pnn_memento.parse_args(shlex.split(args.train_args))
+        if t.num_envs % gpus or (t.num_envs // gpus * t.num_steps) % t.num_minibatches:
+            raise PipelineError(f"--slurm-train.gpus {gpus}: each training job runs {gpus} torchrun ranks, so "
+                                f"--num-envs {t.num_envs} must divide by {gpus} and each rank's batch of "
+                                f"{t.num_envs // gpus} envs x {t.num_steps} steps by --num-minibatches "
+                                f"{t.num_minibatches} (set them in --train-args)")
 
 
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
     try:
         check_args(args)
+        if args.env_ids:  # several games: one pipeline each, side by side
+            import sweep
+
+            return sweep.run_sweep(args)
         check_stage_flags(args)
         out = Path(args.out or default_out(args.env_id))
         pipeline = Pipeline(args, out, load_record(out, args.env_id), args.dry_run)

@@ -3,6 +3,7 @@
     python report.py runs/asterix_pipeline                  # a pipeline.py folder: writes the report into it
     python report.py runs/a_c1 runs/a_c2 runs/a_memento --out report/   # any run folders of ppo_pnn_memento.py
     python report.py runs/pipe_a runs/pipe_b --label old new # two pipelines side by side -> runs/report__<time>/
+    python report.py runs/thesis                            # a sweep (pipeline.py --env-ids): its games in one table
 
 Inputs. Each pipeline folder (pipeline.json) and each folder of run folders is one source; the run folders given
 one by one form one more source. Sources are reported side by side, every row labelled by its source (--label,
@@ -285,9 +286,16 @@ def read_pipeline(p: Path, source: Source) -> None:
             source.missing.append(f"{name}: {st['status']} ({what})")
 
 
+def sweep_games(p: Path) -> list[Path]:
+    """The pipeline folders of a sweep folder (pipeline.py --env-ids: one per game); none if `p` is not one."""
+    if (p / "pipeline.json").is_file() or not p.is_dir():
+        return []
+    return sorted(d for d in p.iterdir() if (d / "pipeline.json").is_file())
+
+
 def find_sources(paths: tuple[str, ...]) -> list[Source]:
     sources, loose = [], None
-    for p in map(Path, paths):
+    for p in [g for q in map(Path, paths) for g in (sweep_games(q) or [q])]:  # a sweep stands for its games
         if (p / "pipeline.json").is_file():
             s = Source(label=p.resolve().name, root=p, inputs=[p])
             read_pipeline(p, s)
@@ -1056,7 +1064,10 @@ def report(args: Args) -> dict:
     label_sources(sources, args.label)
     whole_games = [(label, path, read_whole_games(path))  # checked before anything is written
                    for label, path in whole_game_inputs(sources, args.whole_games)]
-    out = output_folder(args, sources, [p for _, p, _ in whole_games])
+    sweeps = [Path(p) for p in args.paths if sweep_games(Path(p))]
+    # one sweep folder: the combined report goes into it (as a pipeline folder's report goes into that folder)
+    out = sweeps[0] if not args.out and len(args.paths) == 1 and sweeps else output_folder(
+        args, sources, [p for _, p, _ in whole_games])
     if args.pool and len(sources) > 1:
         sources = [pooled(sources)]
     for s in sources:

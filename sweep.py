@@ -1,0 +1,172 @@
+"""sweep.py — several games' pipelines as one command (pipeline.py --env-ids A B C): one pipeline.py per game in
+<out>/<game>, with every other flag as given, side by side; then report.py over <out> writes one combined table.
+
+    python pipeline.py --env-ids AsterixNoFrameskip-v4 PhoenixNoFrameskip-v4 --contexts 3 --base-seeds 1 2 3 \
+        --seeds 1 2 3 --baselines --launcher slurm --parallel 64 --out runs/thesis
+    python sweep.py --env-ids ...   # the same: pipeline.py's flags
+
+<out>/sweep.json records each game: its folder, its pipeline's command and how it ended. Rerunning the same command
+continues every game (each pipeline continues on its own). A second sweep into the same --out adds its games (the
+games of another --contexts, say), and `report.py <out>` reports all of them. Ctrl-C forwards one SIGINT to each
+game's pipeline, which stops its stages, and exits 130.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pipeline
+
+FORMAT_VERSION = 1
+SWEEP_ONLY = ("env_ids", "games_at_once", "out", "env_id")  # set per game, never passed through
+
+
+def game_folder(env_id: str) -> str:
+    return env_id.replace("/", "_")
+
+
+def cli_flags(args, defaults, prefix: str = "--") -> list[str]:
+    """The flags that make tyro parse `defaults` into `args` (only the fields that differ; nested dataclasses as
+    --field.subfield, the way tyro names them)."""
+    flags = []
+    for f in dataclasses.fields(args):
+        value, default = getattr(args, f.name), getattr(defaults, f.name)
+        name = f.name.replace("_", "-")
+        if dataclasses.is_dataclass(value):
+            flags += cli_flags(value, default, f"{prefix}{name}.")
+        elif value == default:
+            continue
+        elif isinstance(value, bool):
+            flags.append(f"{prefix}{name}" if value else f"{prefix}no-{name}")
+        elif isinstance(value, tuple):
+            flags += [f"{prefix}{name}", *map(str, value)]
+        else:  # --flag=value: a value that starts with -- (--train-args) stays a value
+            flags.append(f"{prefix}{name}={value}")
+    return flags
+
+
+def game_argv(args: pipeline.Args, env_id: str, out: Path) -> list[str]:
+    """pipeline.py's command line of one game of the sweep."""
+    game = dataclasses.replace(args, **{k: getattr(pipeline.Args(), k) for k in SWEEP_ONLY})
+    return [sys.executable, str(pipeline.ROOT / "pipeline.py"), "--env-id", env_id, "--out", str(out),
+            *cli_flags(game, pipeline.Args())]
+
+
+def read_sweep(path: Path) -> dict:
+    if not path.is_file():
+        return {"format_version": FORMAT_VERSION, "created_at": pipeline.now(), "games": {}}
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise pipeline.PipelineError(f"{path}: not readable JSON ({e})")
+    if record.get("format_version") != FORMAT_VERSION:
+        raise pipeline.PipelineError(f"{path}: field 'format_version' is {record.get('format_version')}, expected "
+                                     f"{FORMAT_VERSION}")
+    return record
+
+
+def run_sweep(args: pipeline.Args) -> int:
+    out = Path(args.out or f"runs/sweep__{int(time.time())}")
+    if out.exists() and not out.is_dir():
+        raise pipeline.PipelineError(f"--out {out}: is a file, expected a folder")
+    folders = {g: out / game_folder(g) for g in args.env_ids}
+    if len(set(folders.values())) < len(folders):
+        raise pipeline.PipelineError(f"--env-ids {' '.join(args.env_ids)}: two games share a folder name")
+    for g, folder in folders.items():  # every game's flags and folder, before anything starts
+        game = dataclasses.replace(args, env_id=g, env_ids=(), out=str(folder))
+        pipeline.check_args(game)
+        pipeline.check_stage_flags(game)
+        pipeline.load_record(folder, g)
+    commands = {g: game_argv(args, g, folder) for g, folder in folders.items()}
+    if args.dry_run:
+        codes = [subprocess.run(cmd).returncode for cmd in commands.values()]
+        return max(codes)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "sweep.json"
+    record = read_sweep(path)
+    for g, folder in folders.items():
+        record["games"].setdefault(g, {}).update({"out": folder.name, "argv": commands[g], "status": "pending"})
+    save = lambda: pipeline.write_json_atomic(path, record | {"updated_at": pipeline.now()})  # noqa: E731
+    save()
+    at_once = args.games_at_once or (1 if args.launcher == "local" else len(folders))
+    print(f"sweep {out}: {len(folders)} games, {at_once} at a time", flush=True)
+    pending, running, interrupts = list(folders), {}, []
+
+    def on_signal(signum, frame):
+        interrupts.append(signum)
+        for proc, _ in running.values():  # one SIGINT per signal to each game's pipeline (its own process group)
+            try:
+                os.killpg(proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+        print(f"\nstop requested: forwarded to {len(running)} game pipeline(s), waiting for them", file=sys.stderr,
+              flush=True)
+
+    def start(g: str):
+        proc = subprocess.Popen(commands[g], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+        def copy_output():
+            for line in proc.stdout:
+                print(f"[{folders[g].name}] {line}", end="", flush=True)
+
+        reader = threading.Thread(target=copy_output, daemon=True)
+        reader.start()
+        record["games"][g].update({"status": "running", "started_at": pipeline.now()})
+        save()
+        return proc, reader
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while pending or running:
+            while pending and len(running) < at_once and not interrupts:
+                g = pending.pop(0)
+                running[g] = start(g)
+            for g, (proc, reader) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                reader.join()
+                del running[g]
+                rc = proc.returncode
+                status = "done" if rc == 0 else "interrupted" if rc == 130 else "failed"
+                record["games"][g].update({"status": status, "returncode": rc, "finished_at": pipeline.now()})
+                save()
+                print(f"==> [{folders[g].name}] {status} (exit {rc}): {folders[g] / 'pipeline.json'}", flush=True)
+            if interrupts and not running:
+                break
+            time.sleep(0.2)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for proc, reader in running.values():  # only after an error in this process
+            proc.send_signal(signal.SIGINT)
+            proc.wait()
+            reader.join()
+    statuses = {g: record["games"][g]["status"] for g in folders}
+    print("\nsweep summary:", flush=True)
+    for g, status in statuses.items():
+        print(f"  {g}: {status} ({folders[g]})", flush=True)
+    if interrupts:
+        print(f"interrupted: rerun the same command (with --out {out}) to continue", flush=True)
+        return 130
+    if any(s != "done" for s in statuses.values()):
+        print(f"failed games: see their pipeline.json and logs/; rerun the same command (with --out {out})",
+              flush=True)
+        return 1
+    if args.report:
+        result = subprocess.run([sys.executable, str(pipeline.REPORT), str(out)])
+        if result.returncode != 0:
+            print("warning: report.py failed", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(pipeline.main())

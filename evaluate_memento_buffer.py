@@ -245,11 +245,11 @@ def episode_game_seed(seed: int, episode: int) -> int:
 
 
 class StartStates:
-    """Episode e starts in the state a one-game, in-process memento_env vector env reaches after
-    `reset(seed=episode_game_seed(seed, e))`: a fresh game with that stream's no-ops and FIRE, or a Memento reset
-    (a buffer state sampled by that stream; memento_env gives it a fresh future from the same stream, never the
-    stored RNG). So every episode is its own game, whatever --num-envs, shard or order: MinAtar games played one
-    after another on one env would replay shifted copies of one random stream."""
+    """Episode e starts in the state a one-game, in-process vector env of the game's backend reaches after
+    `reset(seed=episode_game_seed(seed, e))`: a fresh game with that stream's no-ops and FIRE, or the backends' one
+    Memento reset, memento_env.memento_reset (a buffer state sampled by that stream; on MinAtar a fresh future from
+    the same stream, never the stored RNG). So every episode is its own game, whatever --num-envs, shard or order:
+    MinAtar games played one after another on one env would replay shifted copies of one random stream."""
 
     def __init__(self, env_id: str, seed: int, memento_buffer: str | None, env_kwargs: dict):
         self.seed = seed

@@ -54,7 +54,7 @@ def cpu_seconds(groups: list) -> float:
     """CPU time of this process (all threads) plus the env worker processes: contention-independent cost."""
     total = time.process_time()
     for envs in groups:
-        for proc in getattr(envs, "_procs", []):  # memento_env's worker processes (Linux /proc)
+        for proc in getattr(envs, "_procs", []):  # atari_env's worker processes (Linux /proc)
             try:
                 fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
                 total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")

@@ -3,7 +3,7 @@
     python benchmarks/bench_minatar.py                                   # SpaceInvaders, the experiment's config
     python benchmarks/bench_minatar.py --env-id MinAtar/Breakout-v1 --rounds 3
 
-1. Env: agent steps/s of memento_env's MinAtarVectorEnv (random actions, in-process) with and without Memento
+1. Env: agent steps/s of minatar_env's MinAtarVectorEnv (random actions, in-process) with and without Memento
    resets, against raw `minatar.Environment.act` + `state()` stepped in one process per core (the most this CPU
    can step the game).
 2. Trainer: one-update runs of column 1 and column 2 (from column 1's checkpoint and a buffer of random-play
@@ -28,7 +28,8 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from memento_env import MementoBuffer, make_vector_env, minatar_spec  # noqa: E402
+from memento_env import MementoBuffer, make_vector_env  # noqa: E402
+from minatar_env import minatar_spec  # noqa: E402
 from pnn import PNN  # noqa: E402
 from ppo_pnn_memento import Args as TrainArgs  # noqa: E402
 from ppo_pnn_memento import train  # noqa: E402

@@ -1,4 +1,4 @@
-"""Agent steps/s of memento_env's vector env (with and without a Memento buffer) side by side with ale-py's C++
+"""Agent steps/s of atari_env's vector env (with and without a Memento buffer) side by side with ale-py's C++
 AtariVectorEnv (same 84x84 gray stack-4 deepmind settings, no restore) and gymnasium's AsyncVectorEnv over
 gymnasium's AtariPreprocessing + FrameStackObservation. Random actions; every env is built and warmed before any
 timing, then the timed runs are interleaved over `rounds` so background load hits all of them alike.
@@ -21,6 +21,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import memento_env as me  # noqa: E402
+from atari_env import rom_name  # noqa: E402
 
 
 @dataclass
@@ -33,7 +34,7 @@ class Args:
     seed: int = 0
     buffer_states: int = 64  # states in the Memento buffer of run (b)
     skip_gymnasium: bool = False
-    num_workers: int | None = None  # memento_env workers (default: min(num_envs, cpu count))
+    num_workers: int | None = None  # atari_env workers (default: min(num_envs, cpu count))
 
 
 def make_buffer(env_id: str, num_states: int, seed: int) -> me.MementoBuffer:
@@ -56,7 +57,7 @@ def make_ale_vector(env_id: str, n: int, seed: int):
     from ale_py.vector_env import AtariVectorEnv as AleVectorEnv
     from gymnasium.vector import AutoresetMode
 
-    env = AleVectorEnv(me.rom_name(env_id), n, img_height=84, img_width=84, grayscale=True, stack_num=4,
+    env = AleVectorEnv(rom_name(env_id), n, img_height=84, img_width=84, grayscale=True, stack_num=4,
                        frameskip=4, maxpool=True, noop_max=30, episodic_life=True, reward_clipping=True,
                        use_fire_reset=True, repeat_action_probability=0.0, max_num_frames_per_episode=108_000,
                        autoreset_mode=AutoresetMode.SAME_STEP)

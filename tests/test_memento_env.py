@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import atari_env  # noqa: E402
 import memento_env as me  # noqa: E402
 
 BREAKOUT = "BreakoutNoFrameskip-v4"
@@ -330,7 +331,7 @@ def test_missing_truncated_corrupt_and_other_game(breakout_buffer, tmp_path):
             me.MementoBuffer.load(tmp_path / name)
         assert "\n" not in str(e.value) and str(tmp_path / name) in str(e.value)
     good = me.MementoBuffer.load(breakout_buffer).metadata
-    asterix = me.atari_env_info(me.atari_spec(ASTERIX))
+    asterix = atari_env.atari_env_info(atari_env.atari_spec(ASTERIX))
     cases = [(asterix, "env_id"), (dict(good, num_actions=6), "num_actions"),
              (dict(good, preprocessing=dict(good["preprocessing"], frame_skip=3)), "preprocessing.frame_skip")]
     for expect, field in cases:

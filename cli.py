@@ -4,6 +4,9 @@ A script's Args stays one flat dataclass (what code and tests construct); `secti
 dataclass tyro parses: one nested dataclass per section (a --help group, no flag prefix), each field with its
 docstring as help, the given metavar, and for a flag whose unset value is a sentinel (None) a line saying what
 happens then instead of "(default: None)". `flatten` turns the parsed sections back into the flat fields.
+Two shapes tyro has no spelling for: a `bool | None` field shown as a pair of flags, --x and --no-x (tyro would
+render "--x {None,True,False}"; `flag_pair` reads the pair back), and a command-line-only flag that is no field
+(e.g. CleanRL's --track, which the script turns into a field's value).
 """
 
 from __future__ import annotations
@@ -25,23 +28,38 @@ def field_docstrings(cls) -> dict[str, str]:
 
 
 def sectioned(cls, sections: dict[str, tuple[str, str]], unset: dict[str, str] | None = None,
-              metavars: dict[str, str] | None = None, required: tuple[str, ...] = ()) -> type:
+              metavars: dict[str, str] | None = None, required: tuple[str, ...] = (),
+              flag_pairs: dict[str, str] | None = None, extra_flags: dict[str, tuple[str, str]] | None = None
+              ) -> type:
     """`sections` maps the first field of each section to (group name, title); `unset` a field to what its unset
-    value does; `required` fields are shown (and parsed) as required, without a default."""
-    unset, metavars = unset or {}, metavars or {}
+    value does; `required` fields are shown (and parsed) as required, without a default; `flag_pairs` a
+    `bool | None` field to the help of its --no- flag (the two flags' values come back as `name` and `no_name`);
+    `extra_flags` a bool flag that is no field of cls to (the field it is shown before, its help)."""
+    unset, metavars, flag_pairs, extra_flags = unset or {}, metavars or {}, flag_pairs or {}, extra_flags or {}
     hints, docs = typing.get_type_hints(cls, include_extras=True), field_docstrings(cls)
+    extra_before = {before: (name, text) for name, (before, text) in extra_flags.items()}
     groups: dict[str, tuple[str, list]] = {}
     for f in fields(cls):
         if f.name in sections:
             groups[sections[f.name][0]] = (sections[f.name][1], [])
+        section_fields = list(groups.values())[-1][1]
+        if f.name in extra_before:
+            name, text = extra_before[f.name]
+            section_fields.append((name, Annotated[bool, tyro.conf.arg(help=text)], field(default=False)))
         hint = f"(default: {unset[f.name]})" if f.name in unset else None
         marker = tyro.conf.arg(help=docs.get(f.name, ""), metavar=metavars.get(f.name), help_behavior_hint=hint)
+        if f.name in flag_pairs:  # two flags of one field, each False unless given
+            no_marker = tyro.conf.arg(help=flag_pairs[f.name], help_behavior_hint="")
+            section_fields.extend([
+                (f.name, Annotated[bool, tyro.conf.FlagCreatePairsOff, marker], field(default=False)),
+                (f"no_{f.name}", Annotated[bool, tyro.conf.FlagCreatePairsOff, no_marker], field(default=False))])
+            continue
         if f.name in required:  # required: the type without its None, and no default
             kind = next(t for t in typing.get_args(hints[f.name]) if t is not type(None))
-            list(groups.values())[-1][1].append((f.name, Annotated[kind, marker]))
+            section_fields.append((f.name, Annotated[kind, marker]))
             continue
         default = field(default=f.default) if f.default is not MISSING else field(default_factory=f.default_factory)
-        list(groups.values())[-1][1].append((f.name, Annotated[hints[f.name], marker], default))
+        section_fields.append((f.name, Annotated[hints[f.name], marker], default))
     parts = []
     for name, (title, section_fields) in groups.items():
         section_fields.sort(key=lambda x: len(x) == 3)  # fields without a default first (dataclass rule)
@@ -57,3 +75,12 @@ def sectioned(cls, sections: dict[str, tuple[str, str]], unset: dict[str, str] |
 def flatten(parsed) -> dict:
     """The flat field values of a parsed `sectioned` dataclass."""
     return {k: v for section in asdict(parsed).values() for k, v in section.items()}
+
+
+def flag_pair(flat: dict, name: str, both_given: str) -> bool | None:
+    """A `flag_pairs` field's value from flatten's dict, whose --no- flag it removes: True for --x, False for
+    --no-x, None for neither; SystemExit(both_given) for both."""
+    yes, no = flat[name], flat.pop(f"no_{name}")
+    if yes and no:
+        raise SystemExit(both_given)
+    return True if yes else False if no else None

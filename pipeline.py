@@ -68,7 +68,7 @@ REPORT = ROOT / "report.py"
 FORMAT_VERSION = 1
 # the code a stage runs: pipeline.json records each file's sha256 (with the git commit) beside its results
 CODE_FILES = ("pipeline.py", "ppo_pnn_memento.py", "evaluate_memento_buffer.py", "select_checkpoint.py",
-              "column_selector.py", "memento_env.py", "pnn.py", "stats.py", "report.py")
+              "column_selector.py", "memento_env.py", "atari_env.py", "minatar_env.py", "gym_env.py", "ranks.py", "pnn.py", "stats.py", "report.py")
 # the agents of the whole-game test, in table order (report.py's names)
 WHOLE_GAME_AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "memento_pnn_score",
                      "memento_pnn_learned")

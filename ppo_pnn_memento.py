@@ -14,15 +14,16 @@ Defaults are Table 4.1 plus the RLlib Atari PPO settings the thesis ran with. Un
 --nproc-per-node G ppo_pnn_memento.py ...) each of the G processes steps num_envs / G of the envs and the
 gradients are averaged over them: the batch, the minibatch and every default mean what they mean in one process.
 
-Read top to bottom: Args, setup (checkpoint, buffer, envs, model), rollout, GAE, PPO update, logging,
-checkpoints.
+Read top to bottom: Args; the pure pieces (GAE, the KL rules, the plateau rule); what stage inputs and resumes
+may combine; the PPO loss; setup (stage inputs, envs, model, run folder); one update's phases (rollout, GAE, the
+PPO epochs) and its bookkeeping (metrics, best.pt, plateau, candidates, latest.pt); train(), the loop that calls
+them; the command line. The torchrun collectives are in ranks.py: in one process each is a no-op.
 """
 
 from __future__ import annotations
 
 import collections
 import ctypes
-import hashlib
 import json
 import math
 import os
@@ -38,8 +39,11 @@ import numpy as np
 import torch
 import tyro
 
+import cli
 from memento_env import MementoBuffer, atomic_write, check_same_game, is_atari_id, make_vector_env, sha256_file
 from pnn import PNN, load_checkpoint, save_checkpoint
+from ranks import (Ranks, all_gather, all_mean, any_rank, average_gradients, global_explained_variance,
+                   global_mean_std, leave_ranks, parameters_sha256, rank_seeds, ranks_from_env, start_ranks)
 
 
 @dataclass
@@ -182,7 +186,7 @@ class Args:
         return self.batch_size // self.num_minibatches
 
 
-# ----- pure pieces: GAE, KL adaptation, plateau ------------------------------------------------------------------
+# ----- pure pieces: GAE, KL adaptation, plateau ---------------------------------------------------------------------
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
                 gamma: float, gae_lambda: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Advantages and value targets for a (T, N) fragment. dones[t] = the episode ended with the action of step t
@@ -308,7 +312,7 @@ def plateau_step(game_steps: list[int], game_scores: list[float], last_step: int
     return None
 
 
-# ----- stage inputs and resume: what may be combined ---------------------------------------------------------------
+# ----- stage inputs and resume: what may be combined ----------------------------------------------------------------
 # flags a resume may change: how long the run goes on, where it reports, how it runs; not what it learns
 RESUME_MAY_CHANGE = ("total_timesteps", "wandb_mode", "wandb_project", "wandb_entity", "wandb_group",
                      "wandb_job_type", "save_every_updates", "stop_on_plateau", "plateau_window_steps",
@@ -435,15 +439,6 @@ def continued_kl_coeff(parent: dict, where: str) -> float:
     return float(kl_coeff)
 
 
-def rank_seeds(seed: int, rank: int, distributed: bool) -> tuple[int, int, int]:
-    """Seeds of python's random, numpy and torch: --seed in one process; under torchrun independent streams from
-    SeedSequence([seed, rank]) (seed + rank would give seed 1's rank 1 the stream of seed 2's rank 0)."""
-    if not distributed:
-        return seed, seed, seed
-    python_seed, numpy_seed, torch_seed = (int(x) for x in np.random.SeedSequence([seed, rank]).generate_state(3))
-    return python_seed, numpy_seed, torch_seed
-
-
 def budget_line(total_timesteps: int, batch_size: int) -> str | None:
     """What runs of a --total-timesteps that is not a multiple of the batch (None when it is)."""
     if total_timesteps % batch_size == 0:
@@ -557,6 +552,27 @@ class MetricsLog:
             self.file.close()
 
 
+ETA_WINDOW_UPDATES = 10  # the ETA uses the mean time of this many recent updates, not the noisy last one
+
+
+def format_duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    hours, rest = divmod(int(seconds), 3600)
+    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
+
+
+def env_states_to_checkpoint(states: list[dict]) -> list[dict]:
+    # checkpoints load with weights_only=True: numpy arrays travel as tensors
+    return [{k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
+             for k, v in s.items()} for s in states]
+
+
+def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
+    return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in s.items()} for s in states]
+
+
+# ----- speed only: the same results, sooner -------------------------------------------------------------------------
 def keep_freed_memory() -> None:
     """glibc hands large freed blocks back to the OS and page-faults them in again at the next minibatch (~35%
     of a CPU update here); keep them in the heap instead."""
@@ -578,26 +594,6 @@ def take_rows(batch: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     if not batch.is_contiguous():  # no 2-D view without copying the whole batch
         return batch[rows]
     return torch.index_select(batch.view(batch.shape[0], -1), 0, rows).view(-1, *batch.shape[1:])
-
-
-ETA_WINDOW_UPDATES = 10  # the ETA uses the mean time of this many recent updates, not the noisy last one
-
-
-def format_duration(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    hours, rest = divmod(int(seconds), 3600)
-    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
-
-
-def env_states_to_checkpoint(states: list[dict]) -> list[dict]:
-    # checkpoints load with weights_only=True: numpy arrays travel as tensors
-    return [{k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
-             for k, v in s.items()} for s in states]
-
-
-def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
-    return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in s.items()} for s in states]
 
 
 # ----- the PPO loss of one minibatch --------------------------------------------------------------------------------
@@ -641,41 +637,8 @@ def ppo_loss(model: PNN, batch: RolloutBatch, rows: torch.Tensor, kl_coeff: floa
     return loss, stats
 
 
-# ----- torchrun: one process per rank, gradients averaged ------------------------------------------------------------
-@dataclass
-class Ranks:
-    """This process's place among torchrun's processes; without torchrun one process of rank 0 (nothing changes)."""
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    local_world_size: int = 1
-    device: torch.device = torch.device("cpu")  # where the collectives' tensors live (NCCL needs the GPU)
 
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:  # rank 0 alone writes wandb, metrics.jsonl, checkpoints and progress lines
-        return self.rank == 0
-
-
-def ranks_from_env() -> Ranks:
-    """The ranks torchrun describes in WORLD_SIZE, RANK, LOCAL_RANK, LOCAL_WORLD_SIZE (absent: one process)."""
-    names = ("WORLD_SIZE", "RANK", "LOCAL_RANK", "LOCAL_WORLD_SIZE")
-    try:
-        world_size, rank, local_rank, local_world_size = (int(os.environ.get(n, default))
-                                                          for n, default in zip(names, (1, 0, 0, 1)))
-    except ValueError:
-        raise SystemExit(f"error: environment {', '.join(f'{n}={os.environ.get(n)!r}' for n in names)}: expected "
-                         f"integers (as torchrun sets them)")
-    if not (world_size >= 1 and 0 <= rank < world_size and 0 <= local_rank < local_world_size <= world_size):
-        raise SystemExit(f"error: environment WORLD_SIZE={world_size} RANK={rank} LOCAL_RANK={local_rank} "
-                         f"LOCAL_WORLD_SIZE={local_world_size}: expected 0 <= RANK < WORLD_SIZE and "
-                         f"0 <= LOCAL_RANK < LOCAL_WORLD_SIZE <= WORLD_SIZE (as torchrun sets them)")
-    return Ranks(rank, world_size, local_rank, local_world_size)
-
-
+# ----- device and the torchrun split --------------------------------------------------------------------------------
 def training_device(args: Args, ranks: Ranks) -> torch.device:
     """--device with CleanRL's --cuda: auto is cuda when there is a GPU and --cuda, else cpu."""
     if args.device == "auto":
@@ -709,104 +672,26 @@ def check_split(args: Args, ranks: Ranks) -> None:
                          f"(--num-envs {args.num_envs} over WORLD_SIZE {ranks.world_size})")
 
 
-def start_ranks(ranks: Ranks, cuda: bool) -> Ranks:
-    """Join torchrun's process group: NCCL with one GPU per local rank, gloo on CPU."""
-    import torch.distributed as dist
 
-    if cuda:
-        if torch.cuda.device_count() < ranks.local_world_size:
-            raise SystemExit(f"error: torchrun started {ranks.local_world_size} processes on this node but it has "
-                             f"{torch.cuda.device_count()} GPUs (one per process; --no-cuda trains on CPU with gloo)")
-        torch.cuda.set_device(ranks.local_rank)
-    dist.init_process_group(backend="nccl" if cuda else "gloo")
-    device = torch.device("cuda", ranks.local_rank) if cuda else torch.device("cpu")
-    return Ranks(ranks.rank, ranks.world_size, ranks.local_rank, ranks.local_world_size, device)
-
-
-def all_gather(ranks: Ranks, value) -> list:
-    """Every rank's `value` (any picklable object), in rank order, on every rank."""
-    if not ranks.distributed:
-        return [value]
-    import torch.distributed as dist
-
-    values = [None] * ranks.world_size
-    dist.all_gather_object(values, value)
-    return values
+# ----- setup: stage inputs, process, envs, model, run folder --------------------------------------------------------
+@dataclass
+class Stage:
+    """What the flags (or the resumed run) ask for, checked against each other before anything is built."""
+    args: Args  # with a resume's saved flags and --add-column resolved
+    mode: str  # base, continued_base, memento_pnn, memento or pnn_normal
+    env_id: str
+    resume_ckpt: dict | None  # --resume's latest.pt
+    parent: dict | None  # --init-checkpoint's checkpoint (a new stage; a resume was checked when its run started)
+    parent_sha256: str | None
+    source_env: dict | None  # the env the checkpoint (resumed or parent) was trained on
+    buffer_sha256: str | None
+    foreign_buffer: bool | None  # the buffer was not made from the parent (--allow-foreign-buffer)
+    optimizer_start: str  # new, continued (the parent's Adam state and beta) or reset (--reset-optimizer)
 
 
-def all_mean(ranks: Ranks, values: list[float]) -> list[float]:
-    """The mean over ranks of each value (one all-reduce, float64)."""
-    if not ranks.distributed:
-        return values
-    import torch.distributed as dist
-
-    t = torch.tensor(values, dtype=torch.float64, device=ranks.device)
-    dist.all_reduce(t)
-    return (t / ranks.world_size).tolist()
-
-
-def any_rank(ranks: Ranks, flag: bool) -> bool:
-    """True on every rank when it is True on any: stop decisions must be the same everywhere, or the ranks that go
-    on wait for the others in the next all-reduce for ever."""
-    return flag if not ranks.distributed else max(all_mean(ranks, [float(flag)])) > 0
-
-
-def average_gradients(parameters: list[torch.Tensor], ranks: Ranks) -> None:
-    """Replace each gradient by its mean over ranks (one all-reduce of all of them): with equal shares of the
-    minibatch per rank this is the gradient of the whole minibatch's mean loss."""
-    if not ranks.distributed:
-        return
-    import torch.distributed as dist
-
-    grads = [p.grad for p in parameters if p.grad is not None]
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    dist.all_reduce(flat)
-    flat /= ranks.world_size
-    offset = 0
-    for g in grads:
-        g.copy_(flat[offset:offset + g.numel()].view_as(g))
-        offset += g.numel()
-
-
-def parameters_sha256(parameters: list[torch.Tensor]) -> str:
-    """sha256 of the parameters' bytes: equal on all ranks after every step, checked at every checkpoint."""
-    digest = hashlib.sha256()
-    for p in parameters:
-        digest.update(p.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
-
-
-def global_mean_std(x: torch.Tensor, ranks: Ranks) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean and (unbiased) std of `x` over all ranks' rows, two passes in float64 (x.mean(), x.std() in one process)."""
-    if not ranks.distributed:
-        return x.mean(), x.std()
-    import torch.distributed as dist
-
-    total = torch.tensor([x.double().sum().item(), x.numel()], dtype=torch.float64, device=ranks.device)
-    dist.all_reduce(total)
-    mean = total[0] / total[1]
-    squares = ((x.double() - mean) ** 2).sum().reshape(1).to(ranks.device)
-    dist.all_reduce(squares)
-    return mean.to(x.dtype), (squares[0] / (total[1] - 1)).sqrt().to(x.dtype)
-
-
-def global_explained_variance(values: torch.Tensor, returns: torch.Tensor, ranks: Ranks) -> float:
-    """1 - Var(returns - values) / Var(returns) over all ranks' rows (nan when the returns do not vary)."""
-    if not ranks.distributed:
-        y_pred, y_true = values.cpu().numpy(), returns.cpu().numpy()
-        var_y = np.var(y_true)
-        return float("nan") if var_y == 0 else float(1 - np.var(y_true - y_pred) / var_y)
-    y, d = returns.double(), (returns - values).double()
-    n, sy, syy, sd, sdd = all_mean(ranks, [y.numel(), y.sum().item(), (y * y).sum().item(), d.sum().item(),
-                                           (d * d).sum().item()])
-    var_y, var_d = syy / n - (sy / n) ** 2, sdd / n - (sd / n) ** 2
-    return float("nan") if var_y <= 0 else float(1 - var_d / var_y)
-
-
-# ----- training -----------------------------------------------------------------------------------------------------
-def train(args: Args) -> dict:
-    keep_freed_memory()
-    ranks = ranks_from_env()  # under torchrun: this process's rank; else one process (nothing changes)
+def stage_inputs(args: Args, ranks: Ranks) -> Stage:
+    """The resumed run's flags, the parent checkpoint and the Memento buffer, refused (one-line SystemExit) when they
+    disagree with each other, the env id or the torchrun split."""
     resume_ckpt = None
     if args.resume:  # the interrupted run's args, with the changes a resume may make
         resume_ckpt = load_checkpoint(args.resume)
@@ -820,7 +705,7 @@ def train(args: Args) -> dict:
     check_split(args, ranks)
     check_plateau_flags(args)
 
-    # ---- stage inputs: the parent checkpoint and the Memento buffer must agree with each other and the env id
+    # the parent checkpoint and the Memento buffer must agree with each other and the env id
     parent = load_checkpoint(args.init_checkpoint) if args.init_checkpoint and resume_ckpt is None else None
     if parent is not None and "env" not in parent:
         raise SystemExit(f"error: {args.init_checkpoint}: field 'env' missing, expected the game it was trained on")
@@ -854,8 +739,13 @@ def train(args: Args) -> dict:
     # a fresh Adam and beta = --kl-coeff, or the parent's when its last column keeps training (issue 20.4)
     optimizer_start = ("new" if resume_ckpt is not None or mode not in ("continued_base", "memento")
                        else "reset" if args.reset_optimizer else "continued")
+    return Stage(args, mode, env_id, resume_ckpt, parent, parent_sha256, source_env, buffer_sha256, foreign_buffer,
+                 optimizer_start)
 
-    # ---- seeding (each rank samples its own actions and minibatches; one process: --seed)
+
+def seed_and_place(args: Args, ranks: Ranks) -> tuple[Ranks, torch.device]:
+    """Seed python, numpy and torch (each rank its own stream; one process: --seed), pick the device and, under
+    torchrun, join the process group."""
     python_seed, numpy_seed, torch_seed = rank_seeds(args.seed, ranks.rank, ranks.distributed)
     random.seed(python_seed)
     np.random.seed(numpy_seed)
@@ -865,10 +755,13 @@ def train(args: Args) -> dict:
     if ranks.distributed:
         ranks = start_ranks(ranks, cuda=device.type == "cuda")
         device = ranks.device
-    num_envs = args.num_envs // ranks.world_size  # this rank's envs (all of them in one process)
-    batch_size, minibatch_size = num_envs * args.num_steps, args.minibatch_size // ranks.world_size
+    return ranks, device
 
-    # ---- environments (memento_env.py: deepmind stack, or a Memento env when a buffer is given)
+
+def make_envs(args: Args, env_id: str, ranks: Ranks):
+    """This rank's envs (memento_env.make_vector_env: the game's backend, with the Memento resets of
+    --memento-buffer)."""
+    num_envs = args.num_envs // ranks.world_size
     # MinAtar's benchmark settings go only to MinAtar ids (an Atari env takes no such arguments)
     minatar = (dict(sticky_action_prob=args.minatar_sticky_action_prob,
                     difficulty_ramping=args.minatar_difficulty_ramping) if env_id.startswith("MinAtar/") else {})
@@ -876,370 +769,555 @@ def train(args: Args) -> dict:
     # stream distinct (CartPole seeds env i with seed + i); the node's cores are shared by its ranks' emulators
     workers = {} if not ranks.distributed or not is_atari_id(env_id) else {
         "num_workers": max(1, min(num_envs, (os.cpu_count() or 1) // ranks.local_world_size))}
-    envs = make_vector_env(env_id, num_envs, args.seed + ranks.rank * num_envs, memento_buffer=args.memento_buffer,
+    return make_vector_env(env_id, num_envs, args.seed + ranks.rank * num_envs, memento_buffer=args.memento_buffer,
                            episodic_life=True, clip_rewards=args.clip_rewards,
                            max_episode_frames=args.max_episode_frames, **minatar, **workers)
+
+
+def build_model(stage: Stage, envs, device: torch.device) -> PNN:
+    """A new base model, the parent's (continued), or the parent's extended by a column (the earlier ones frozen)."""
+    args = stage.args
+    obs_shape, num_actions = envs.single_observation_space.shape, int(envs.single_action_space.n)
+    expect = {"obs_shape": obs_shape, "num_actions": num_actions}
+    if stage.resume_ckpt is not None:
+        model = PNN.from_checkpoint(stage.resume_ckpt, expect=expect)
+    elif stage.parent is not None:
+        model = PNN.from_checkpoint(stage.parent, expect=expect)
+        if stage.mode in MODES_WITH_A_NEW_COLUMN:
+            model.add_column(seed=args.seed, alpha_init=args.alpha_init)  # Sec. 3.1: alpha in {1, 0.1, 0.01}
+    else:
+        model = PNN(obs_shape, num_actions, 1, args.alpha_init, args.mlp_hidden, seed=args.seed)
+    return model.to(device)
+
+
+def build_optimizer(stage: Stage, model: PNN) -> tuple[torch.optim.Adam, float]:
+    """Adam over the trainable (last) column, and beta: fresh ones, or the parent's when the column goes on."""
+    args = stage.args
+    # built after add_column, so that it holds the new column; fused: one kernel per step for all parameters
+    # (half the optimizer time of the per-tensor loop on CPU)
+    optimizer = torch.optim.Adam(model.trainable_parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    kl_coeff = args.kl_coeff
+    if stage.optimizer_start == "continued":  # the same column's Adam moments, step count and beta go on
+        optimizer.load_state_dict(continued_optimizer_state(stage.parent, model, args.init_checkpoint))
+        for group in optimizer.param_groups:  # the parent's lr came with its state: this run's is the flag's
+            group["lr"] = args.learning_rate
+        kl_coeff = continued_kl_coeff(stage.parent, args.init_checkpoint)
+    return optimizer, kl_coeff
+
+
+def new_lineage(stage: Stage, kl_coeff: float) -> dict:
+    """Where this run's model and data come from (kept in every checkpoint; a resume keeps its run's)."""
+    return {"mode": stage.mode, "parent_checkpoint": stage.args.init_checkpoint,
+            "parent_checkpoint_sha256": stage.parent_sha256,
+            "memento_buffer": stage.args.memento_buffer, "memento_buffer_sha256": stage.buffer_sha256,
+            "foreign_buffer": stage.foreign_buffer,
+            # continued: the parent's Adam state and beta; reset (--reset-optimizer) or new: fresh ones
+            "optimizer_and_kl_coeff": stage.optimizer_start, "kl_coeff_start": kl_coeff,
+            "parent_lineage": stage.parent.get("lineage") if stage.parent else None}
+
+
+def new_train_state(kl_coeff: float) -> dict:
+    """The run's state that the checkpoints keep (train_state). game_steps/game_scores: every finished game (the
+    plateau rule's input, kept whole so that a resume with another --plateau-window-steps still has it);
+    plateau_checks: PlateauCheck dicts; candidates: the candidate checkpoints written."""
+    return {"global_step": 0, "update": 0, "kl_coeff": kl_coeff, "best_score": -math.inf,
+            "best_update": None, "plateau_step": None, "recent_scores": [], "game_steps": [], "game_scores": [],
+            "plateau_checks": [], "candidates": [], "wandb_id": None, "episodes": 0}
+
+
+def resume_run(stage: Stage, ranks: Ranks, optimizer: torch.optim.Adam, state: dict) -> tuple[Path, dict]:
+    """Continue the resumed run in place: its Adam, state, lineage and torch RNG; its metrics records and candidate
+    checkpoints past latest.pt are dropped (the updates after it run again). Returns (run folder, lineage)."""
+    args, ckpt = stage.args, stage.resume_ckpt
+    run_dir = Path(args.resume).parent
+    optimizer.load_state_dict(ckpt["optimizer"])
+    state.update(ckpt["train_state"])
+    rng = ckpt["rng"]
+    torch.set_rng_state(rng["torch_per_rank"][ranks.rank] if ranks.distributed else rng["torch"])
+    # the updates after the checkpoint are run again: their records (a crash's) must not appear twice
+    dropped = drop_records_after(run_dir / "metrics.jsonl", state["global_step"]) if ranks.is_main else 0
+    if dropped:
+        print(f"resume: dropped {dropped} metrics.jsonl records past step {state['global_step']:,} "
+              f"(written after {args.resume})", flush=True)
+    # and the candidate checkpoints those updates wrote: they are written again, each listed once
+    gone = drop_candidates_after(run_dir, state["global_step"], state["candidates"]) if ranks.is_main else []
+    if gone:
+        print(f"resume: deleted {len(gone)} candidate checkpoint(s) past step {state['global_step']:,} "
+              f"({', '.join(gone)}; written after {args.resume}, written again)", flush=True)
+    return run_dir, ckpt["lineage"]
+
+
+def new_run_dir(args: Args, env_id: str, ranks: Ranks) -> Path:
+    """runs/<run name>, made by rank 0; refused when it exists."""
+    # rank 0's name for all ranks: the default one holds the time, which differs between processes
+    run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_name = all_gather(ranks, run_name)[0]
+    run_dir = Path("runs") / run_name
+    if any_rank(ranks, run_dir.exists()):  # every rank looked before rank 0 makes it
+        raise SystemExit(f"error: {run_dir}: run folder exists already (--resume {run_dir}/latest.pt "
+                         f"continues it; --run-name picks another)")
+    if ranks.is_main:
+        run_dir.mkdir(parents=True)
+    return run_dir
+
+
+def start_wandb(stage: Stage, ranks: Ranks, run_dir: Path, state: dict, column: int, lineage: dict, env_info: dict):
+    """Rank 0's wandb run (the resumed run's id, if any; x axis global_step); None on the other ranks."""
+    if not ranks.is_main:
+        return None
+    import wandb
+
+    args = stage.args
+    wandb_run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, name=run_dir.name,
+                           group=args.wandb_group, job_type=args.wandb_job_type,
+                           dir=str(run_dir), mode=args.wandb_mode, id=state["wandb_id"], resume="allow",
+                           config={**asdict(args), "mode": stage.mode, "column": column, "lineage": lineage,
+                                   "env_info": env_info, "world_size": ranks.world_size},
+                           settings=wandb.Settings(quiet=True))
+    state["wandb_id"] = wandb_run.id
+    wandb_run.define_metric("global_step")
+    wandb_run.define_metric("*", step_metric="global_step")
+    return wandb_run
+
+
+@dataclass
+class Run:
+    """One training run's parts, built once by start_run and shared by the phases of every update."""
+    args: Args
+    mode: str
+    env_id: str
+    ranks: Ranks
+    device: torch.device
+    envs: object  # memento_env.make_vector_env's vector env
+    model: PNN
+    optimizer: torch.optim.Adam
+    trainable: list[torch.nn.Parameter]  # the last column's parameters, the ones Adam steps
+    frozen_columns: list[dict]  # the earlier columns' state_dicts at the start (checked unchanged at the end)
+    lineage: dict
+    run_dir: Path
+    state: dict  # new_train_state's fields
+    recent_scores: collections.deque  # the last --score-window-episodes game scores (the smoothed score)
+    metrics: MetricsLog
+    wandb_run: object  # None on ranks other than 0
+    latest_update: int | None  # the update latest.pt holds (None: none written yet)
+
+    @property
+    def column(self) -> int:  # 1-based number of the trained column
+        return self.model.num_columns
+
+    @property
+    def num_envs(self) -> int:  # this rank's envs (all of them in one process)
+        return self.args.num_envs // self.ranks.world_size
+
+    @property
+    def num_updates(self) -> int:
+        return self.args.total_timesteps // self.args.batch_size
+
+    def log(self, *lines, **kwargs) -> None:  # progress lines from rank 0 only
+        if self.ranks.is_main:
+            print(*lines, **kwargs)
+
+
+def start_run(stage: Stage, ranks: Ranks, device: torch.device, envs) -> Run:
+    """The model, Adam and the run folder (new, or the resumed one), args.json, wandb and metrics.jsonl."""
+    args = stage.args
+    if stage.source_env is not None:
+        check_same_game(stage.source_env, envs.env_info, where=args.resume or args.init_checkpoint)
+    model = build_model(stage, envs, device)
+    frozen_columns = [{k: v.clone() for k, v in c.state_dict().items()} for c in model.columns[:-1]]
+    optimizer, kl_coeff = build_optimizer(stage, model)
+    lineage = new_lineage(stage, kl_coeff)
+    state = new_train_state(kl_coeff)
+    if stage.resume_ckpt is not None:
+        run_dir, lineage = resume_run(stage, ranks, optimizer, state)
+    else:
+        run_dir = new_run_dir(args, stage.env_id, ranks)
+    if ranks.is_main:
+        atomic_write(run_dir / "args.json", lambda f: f.write(json.dumps(asdict(args), indent=2).encode()))
+    wandb_run = start_wandb(stage, ranks, run_dir, state, model.num_columns, lineage, envs.env_info)
+    metrics = MetricsLog(run_dir / "metrics.jsonl" if ranks.is_main else None, wandb_run)
+    return Run(args, stage.mode, stage.env_id, ranks, device, envs, model, optimizer,
+               list(model.trainable_parameters()), frozen_columns, lineage, run_dir, state,
+               collections.deque(state["recent_scores"], maxlen=args.score_window_episodes), metrics, wandb_run,
+               latest_update=state["update"] if stage.resume_ckpt is not None else None)
+
+
+def announce(run: Run, stage: Stage) -> None:
+    """The run's first lines: mode, game, column, updates, run folder, and what it does with the parent's Adam."""
+    args, kl_coeff = run.args, run.lineage["kl_coeff_start"]
+    run.log(f"{run.mode} | {run.env_id} | column {run.column}/{run.model.num_columns} | {run.num_updates} updates "
+            f"of {args.batch_size} steps | run dir {run.run_dir}"
+            + (f" | {run.ranks.world_size} processes of {run.num_envs} envs" if run.ranks.distributed else ""),
+            flush=True)
+    if budget_line(args.total_timesteps, args.batch_size):
+        run.log(budget_line(args.total_timesteps, args.batch_size), flush=True)
+    if stage.optimizer_start == "continued":
+        run.log(f"continuing the Adam state and beta {kl_coeff:.3g} of {args.init_checkpoint} (--reset-optimizer "
+                f"starts fresh ones)", flush=True)
+    elif stage.optimizer_start == "reset":
+        run.log(f"--reset-optimizer: a fresh Adam and beta {kl_coeff:.3g} (--kl-coeff), not "
+                f"{args.init_checkpoint}'s", flush=True)
+
+
+def save(run: Run, name: str) -> None:
+    """runs/<run>/<name>: model, Adam, beta, the run state and torch RNG of every rank, and for latest.pt the games
+    in progress, so that a resume continues exactly."""
+    state = run.state
+    state["recent_scores"] = list(run.recent_scores)
+    env_states = None
+    if name == "latest.pt" and hasattr(run.envs, "clone_states"):
+        try:
+            env_states = env_states_to_checkpoint(run.envs.clone_states(list(range(run.num_envs))))
+        except Exception as e:  # e.g. workers gone after a crash: still write the model
+            print(f"warning: env states not saved ({e}); a resume starts new games", file=sys.stderr)
+    rng = {"torch": torch.get_rng_state()}
+    if run.ranks.distributed:  # every rank's games and RNG stream, so that a resume continues exactly
+        gathered = all_gather(run.ranks, (env_states, rng["torch"], parameters_sha256(run.trainable)))
+        if len({digest for _, _, digest in gathered}) > 1:
+            raise RuntimeError(f"the torchrun ranks' parameters differ at update {state['update']} (sha256 "
+                               f"{', '.join(d[:12] for _, _, d in gathered)}): a bug, not saved")
+        env_states = None if any(e is None for e, _, _ in gathered) else [s for e, _, _ in gathered for s in e]
+        rng["torch_per_rank"] = [r for _, r, _ in gathered]
+    if run.ranks.is_main:
+        save_checkpoint(run.run_dir / name, run.model, env=run.envs.env_info, column=run.column, mode=run.mode,
+                        args=asdict(run.args), optimizer=run.optimizer.state_dict(), kl_coeff=state["kl_coeff"],
+                        global_step=state["global_step"], update=state["update"], train_state=dict(state),
+                        rng=rng, lineage=run.lineage, env_states=env_states, world_size=run.ranks.world_size)
+    if name == "latest.pt":
+        run.latest_update = state["update"]
+
+
+# ----- one update: rollout, GAE, PPO epochs -------------------------------------------------------------------------
+@dataclass
+class Rollout:
+    """One update's rollout storage, (num_steps, num_envs, ...); reused by every update."""
+    obs: torch.Tensor
+    actions: torch.Tensor
+    old_logits: torch.Tensor  # the rollout policy's logits (its log-probabilities and the exact KL come from them)
+    rewards: torch.Tensor
+    dones: torch.Tensor
+    values: torch.Tensor
+    # per layer, the frozen columns' activations (concatenated) over the whole batch, rows as batch.obs's:
+    # kept from the rollout for every epoch; allocated at the first step (None: column 1 has no laterals)
+    laterals: list[torch.Tensor] | None = None
+
+
+def new_rollout(args: Args, num_envs: int, obs_shape: tuple[int, ...], num_actions: int,
+                device: torch.device) -> Rollout:
+    if len(obs_shape) == 3:  # frames stored channels-last, the convs' layout: no conversion per minibatch
+        c, h, w = obs_shape
+        obs = torch.zeros((args.num_steps, num_envs, h, w, c), dtype=torch.uint8, device=device
+                          ).permute(0, 1, 4, 2, 3)
+    else:
+        obs = torch.zeros((args.num_steps, num_envs, *obs_shape), device=device)
+    actions = torch.zeros((args.num_steps, num_envs), dtype=torch.long, device=device)
+    old_logits = torch.zeros((args.num_steps, num_envs, num_actions), device=device)
+    rewards, dones, values = (torch.zeros((args.num_steps, num_envs), device=device) for _ in range(3))
+    return Rollout(obs, actions, old_logits, rewards, dones, values)
+
+
+def first_observations(run: Run, stage: Stage) -> torch.Tensor:
+    """The games a resumed run left (latest.pt holds all ranks' envs in order), else fresh resets."""
+    ckpt = stage.resume_ckpt
+    if ckpt is not None and ckpt.get("env_states"):
+        mine = ckpt["env_states"][run.ranks.rank * run.num_envs:(run.ranks.rank + 1) * run.num_envs]
+        next_obs_np = run.envs.restore_states(list(range(run.num_envs)), env_states_from_checkpoint(mine))
+    else:
+        next_obs_np, _ = run.envs.reset(seed=run.args.seed + run.ranks.rank * run.num_envs)
+    return torch.as_tensor(next_obs_np, device=run.device).clone()
+
+
+def collect_rollout(run: Run, rollout: Rollout, next_obs: torch.Tensor) -> tuple[torch.Tensor, list[tuple]]:
+    """--num-steps agent steps in each env with the trained column. Returns the observation after the last step
+    and this rank's games that ended: (global_step, return, score, length)."""
+    args, num_envs, state = run.args, run.num_envs, run.state
+    run.model.eval()
+    finished = []
+    for step in range(args.num_steps):
+        rollout.obs[step] = next_obs
+        with torch.no_grad():
+            # the frozen columns' activations: for this step's action, and kept for every epoch
+            logits, value, laterals = run.model.forward_with_laterals(rollout.obs[step])
+            # = Categorical(logits).sample() without the distribution object's checks (~1 ms a step)
+            action = torch.multinomial(torch.softmax(logits, -1), 1).squeeze(1)
+            if laterals is not None:
+                if rollout.laterals is None:
+                    rollout.laterals = [torch.empty(
+                        (num_envs * args.num_steps, *h.shape[1:]), device=run.device,
+                        memory_format=torch.channels_last if h.dim() == 4 else torch.contiguous_format)
+                        for h in laterals]
+                rows = slice(step * num_envs, (step + 1) * num_envs)  # = rows of batch.obs
+                for h, store in zip(laterals, rollout.laterals):
+                    store[rows] = h
+        rollout.actions[step], rollout.values[step], rollout.old_logits[step] = action, value, logits
+        next_obs_np, reward, terminated, truncated, infos = run.envs.step(action.cpu().numpy())
+        state["global_step"] += args.num_envs  # agent steps over all ranks
+        next_obs = torch.as_tensor(next_obs_np, device=run.device)  # a fresh array from the vector env
+        rollout.rewards[step] = torch.as_tensor(reward, device=run.device, dtype=torch.float32)
+        rollout.dones[step] = torch.as_tensor(np.logical_or(terminated, truncated), device=run.device,
+                                              dtype=torch.float32)
+        if "episode" in infos:
+            episode = infos["episode"]
+            for i in np.flatnonzero(infos["_episode"]):
+                finished.append((state["global_step"], float(episode["r"][i]), float(episode["score"][i]),
+                                 int(episode["l"][i])))
+    return next_obs, finished
+
+
+def record_games(run: Run, finished: list[tuple]) -> None:
+    """Every rank's finished games, in step order (rank by rank within a step), into the smoothed score, the
+    plateau rule's input and metrics.jsonl: all ranks then hold the same smoothed score, so best.pt, the plateau
+    and the stop decision agree."""
+    games = sorted(((g, r) for r, mine in enumerate(all_gather(run.ranks, finished)) for g in mine),
+                   key=lambda game: game[0][0])
+    for (step_of_end, episodic_return, score, length), rank in games:
+        run.recent_scores.append(score)
+        run.state["game_steps"].append(step_of_end)
+        run.state["game_scores"].append(score)
+        run.state["episodes"] += 1
+        run.metrics.log(step_of_end, {"charts/episodic_return": episodic_return, "charts/game_score": score,
+                                      "charts/episodic_length": length,
+                                      **({"rank": rank} if run.ranks.distributed else {})})
+
+
+def rollout_batch(run: Run, rollout: Rollout, next_obs: torch.Tensor) -> RolloutBatch:
+    """The rollout as rows for SGD, with GAE advantages (standardised over all ranks' rows) and value targets."""
+    args = run.args
+    # log pi_old(a|s) of the whole fragment in one op (not one per step)
+    logprobs = torch.log_softmax(rollout.old_logits, -1).gather(2, rollout.actions[..., None]).squeeze(2)
+    # GAE (the frame-cap truncation is treated as an episode end, as in CleanRL)
+    with torch.no_grad():
+        next_value = run.model(next_obs)[1]
+    advantages, returns = compute_gae(rollout.rewards, rollout.values, rollout.dones, next_value, args.gamma,
+                                      args.gae_lambda)
+    b_advantages = advantages.reshape(-1)
+    if args.norm_adv:  # RLlib standardises over the whole train batch (all ranks' rows)
+        mean, std = global_mean_std(b_advantages, run.ranks)
+        b_advantages = (b_advantages - mean) / (std + 1e-8)
+    # frames stay channels-last through every gather (a view); the frozen columns' activations from the rollout
+    # serve every epoch (no recomputation)
+    return RolloutBatch(obs=rollout.obs.reshape(-1, *rollout.obs.shape[2:]), laterals=rollout.laterals,
+                        actions=rollout.actions.reshape(-1), logprobs=logprobs.reshape(-1),
+                        old_logits=rollout.old_logits.reshape(-1, rollout.old_logits.shape[-1]),
+                        advantages=b_advantages, returns=returns.reshape(-1), values=rollout.values.reshape(-1))
+
+
+def ppo_update(run: Run, batch: RolloutBatch) -> tuple[list[float], dict[str, list[float]]]:
+    """--update-epochs passes of SGD over the batch in --num-minibatches minibatches; returns the last epoch's
+    per-minibatch KL and loss parts (the KL adaptation and the logged losses read them)."""
+    args, model, optimizer = run.args, run.model, run.optimizer
+    batch_size = run.num_envs * args.num_steps
+    minibatch_size = args.minibatch_size // run.ranks.world_size  # this rank's share, of its own rows
+    model.train()
+    for epoch in range(args.update_epochs):
+        epoch_kls, epoch_stats = [], collections.defaultdict(list)
+        for mb in torch.randperm(batch_size, device=run.device).split(minibatch_size):
+            loss, stats = ppo_loss(model, batch, mb, run.state["kl_coeff"], args)
+            optimizer.zero_grad()
+            loss.backward()
+            average_gradients(run.trainable, run.ranks)  # every rank steps Adam with the same gradient
+            if args.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(run.trainable, args.max_grad_norm)
+            optimizer.step()
+
+            epoch_kls.append(stats["kl"])
+            for k, v in stats.items():
+                if k != "kl":
+                    epoch_stats[k].append(v)
+    return epoch_kls, epoch_stats
+
+
+# ----- bookkeeping after an update: metrics, best.pt, plateau, candidates -------------------------------------------
+def last_epoch_means(ranks: Ranks, epoch_kls: list[float], epoch_stats: dict[str, list[float]]
+                     ) -> tuple[float, dict]:
+    """The last epoch's mean KL (RLlib's sampled KL, which beta follows) and mean loss parts, over all ranks (every
+    rank ran as many minibatches of the same size)."""
+    means = all_mean(ranks, [float(np.mean(epoch_kls))] + [float(np.mean(v)) for v in epoch_stats.values()])
+    return means[0], {f"losses/{k}": v for k, v in zip(epoch_stats, means[1:])}
+
+
+def update_metrics(run: Run, losses: dict, measured_kl: float, kl_coeff_used: float, explained_var: float,
+                   sps: int, seconds: dict, smoothed: float | None) -> dict:
+    """The update's metrics record: losses, KL and beta, speed, the new column's alphas, the smoothed score."""
+    metrics = {**losses, "losses/explained_variance": explained_var, "ppo/kl": measured_kl,
+               "ppo/kl_coeff": kl_coeff_used, "charts/learning_rate": run.optimizer.param_groups[0]["lr"],
+               "charts/SPS": sps, "pnn/column": run.column, **{f"perf/{k}_seconds": v for k, v in seconds.items()}}
+    for name, p in run.model.columns[-1].named_parameters():
+        if name.endswith("alpha"):
+            for t, a in enumerate(p.detach().cpu().tolist()):
+                metrics[f"pnn/alpha/{name[:-len('.alpha')]}/from_column_{t + 1}"] = a
+    if smoothed is not None:
+        metrics["charts/smoothed_game_score"] = smoothed
+    return metrics
+
+
+def save_best(run: Run, smoothed: float | None) -> None:
+    """best.pt at a new maximum of the smoothed score, from a full window only (a handful of early games is noise)."""
+    state = run.state
+    if len(run.recent_scores) == run.args.score_window_episodes:
+        if smoothed > state["best_score"]:  # strict: best.pt is the EARLIEST update at the max (Fig. 3.2a)
+            state["best_score"], state["best_update"] = smoothed, state["update"]
+            save(run, "best.pt")
+
+
+def check_plateau(run: Run, metrics: dict) -> bool:
+    """The plateau rule at each window boundary this update passed (Fig. 3.2a, tested instead of by eye), its
+    checks into `metrics`; True when it detects the plateau now and --stop-on-plateau asks to stop."""
+    args, state = run.args, run.state
+    min_games = args.plateau_min_games or args.score_window_episodes
+    stop = False
+    for boundary in check_boundaries(state["global_step"] - args.batch_size, state["global_step"],
+                                     args.plateau_window_steps):
+        check = plateau_check(state["game_steps"], state["game_scores"], boundary, args.plateau_window_steps,
+                              min_games, args.plateau_min_improvement)
+        state["plateau_checks"].append(asdict(check))
+        metrics.update({f"plateau/{k}": (float(v) if isinstance(v, bool) else v)
+                        for k, v in asdict(check).items() if v is not None})
+        if state["plateau_step"] is None and plateau_reached(state["plateau_checks"]):
+            state["plateau_step"] = state["global_step"]
+            metrics["plateau/plateau_step"] = state["plateau_step"]
+            run.log(f"plateau detected at step {state['plateau_step']:,}: mean game score "
+                    f"{check.mean_recent:.1f} over the {check.games_recent} games of the last "
+                    f"{args.plateau_window_steps:,} agent steps, {check.mean_previous:.1f} before "
+                    f"(improvement {check.improvement:+.1%}, 95% upper bound {check.upper_bound:+.1%} < "
+                    f"{args.plateau_min_improvement:.1%}, the second check in a row); best smoothed "
+                    f"{state['best_score']:.1f} (update {state['best_update']})", flush=True)
+            stop = args.stop_on_plateau
+    return stop
+
+
+def save_candidate(run: Run, smoothed: float | None) -> None:
+    """A candidate checkpoint at each --candidate-every-steps multiple this update passed, for the independent
+    evaluation that chooses the next stage's start."""
+    args, state = run.args, run.state
+    every = args.plateau_window_steps if args.candidate_every_steps == 0 else args.candidate_every_steps
+    if every > 0 and state["global_step"] // every > (state["global_step"] - args.batch_size) // every:
+        state["candidates"].append({"path": candidate_name(state["global_step"]), "global_step": state["global_step"],
+                                    "update": state["update"], "smoothed_game_score": smoothed})
+        save(run, candidate_name(state["global_step"]))
+
+
+def progress_line(run: Run, smoothed: float | None, sps: int, measured_kl: float, kl_coeff_used: float,
+                  eta_seconds: float) -> str:
+    state = run.state
+    return (f"update {state['update']}/{run.num_updates} | step {state['global_step']:,} | score "
+            f"{'-' if smoothed is None else f'{smoothed:.1f}'} (mean of last {len(run.recent_scores)}/"
+            f"{run.args.score_window_episodes} ep, {state['episodes']} ep done) | SPS {sps} | "
+            f"kl {measured_kl:.4f} beta {kl_coeff_used:.3g} | ETA {format_duration(eta_seconds)}")
+
+
+def finish(run: Run, stop: StopFlag, losses: dict, session_steps: int, session_seconds: float) -> dict:
+    """The run's summary (train()'s return value) and its closing line."""
+    args, state, run_dir = run.args, run.state, run.run_dir
+    frozen_unchanged = all(
+        all(torch.equal(v, run.frozen_columns[c][k]) for k, v in run.model.columns[c].state_dict().items())
+        for c in range(len(run.frozen_columns)))
+    summary = {"run_dir": str(run_dir), "mode": run.mode, "column": run.column, "global_step": state["global_step"],
+               "updates": state["update"], "best_score": state["best_score"], "best_update": state["best_update"],
+               "plateau_step": state["plateau_step"], "frozen_columns_unchanged": frozen_unchanged,
+               "candidates": [str(run_dir / c["path"]) for c in state["candidates"]],
+               # a stop on the plateau (--stop-on-plateau) is a finished run, not an interruption
+               "interrupted": (stop.requested and state["update"] < run.num_updates
+                               and not (args.stop_on_plateau and state["plateau_step"] is not None)),
+               **losses}
+    best = (f"best smoothed game score {state['best_score']:.1f} at update {state['best_update']} -> "
+            f"{run_dir / 'best.pt'}" if state["best_update"] is not None else
+            f"no best.pt (it needs {args.score_window_episodes} finished games, --score-window-episodes)")
+    run.log(f"\n{'interrupted' if summary['interrupted'] else 'done'}: {run.mode}, column {run.column} of "
+            f"{run.env_id}; this session {session_steps:,} agent steps in {format_duration(session_seconds)}; "
+            f"run total {state['global_step']:,} of {args.total_timesteps:,} agent steps; {best}; latest -> "
+            f"{run_dir / 'latest.pt'}"
+            + ("" if frozen_unchanged else " (WARNING: frozen columns changed)")
+            + (f"\ncurves: wandb leet {run_dir / 'wandb'}" if args.wandb_mode != "disabled" else
+               f"\ncurves: {run_dir / 'metrics.jsonl'} (wandb disabled)")
+            + "; tables and Fig. 4.3 of several runs: python report.py <pipeline or run folders>", flush=True)
+    return summary
+
+
+# ----- training -----------------------------------------------------------------------------------------------------
+def train(args: Args) -> dict:
+    """Train the run the flags describe (or continue --resume's) and return its summary."""
+    keep_freed_memory()
+    ranks = ranks_from_env()  # under torchrun: this process's rank; else one process (nothing changes)
+    stage = stage_inputs(args, ranks)
+    args = stage.args
+    ranks, device = seed_and_place(args, ranks)
+    envs = make_envs(args, stage.env_id, ranks)
     previous_threads = torch.get_num_threads()
     try:
         if args.torch_threads > 0:
             torch.set_num_threads(args.torch_threads)
-        if source_env is not None:
-            check_same_game(source_env, envs.env_info, where=args.resume or args.init_checkpoint)
-        obs_shape = envs.single_observation_space.shape
-        num_actions = int(envs.single_action_space.n)
-
-        # ---- model: new, continued, or extended by one column (earlier columns frozen by add_column)
-        if resume_ckpt is not None:
-            model = PNN.from_checkpoint(resume_ckpt, expect={"obs_shape": obs_shape, "num_actions": num_actions})
-        elif parent is not None:
-            model = PNN.from_checkpoint(parent, expect={"obs_shape": obs_shape, "num_actions": num_actions})
-            if mode in MODES_WITH_A_NEW_COLUMN:
-                model.add_column(seed=args.seed, alpha_init=args.alpha_init)  # Sec. 3.1: alpha in {1, 0.1, 0.01}
-        else:
-            model = PNN(obs_shape, num_actions, 1, args.alpha_init, args.mlp_hidden, seed=args.seed)
-        model = model.to(device)
-        parent_columns = [{k: v.clone() for k, v in c.state_dict().items()} for c in model.columns[:-1]]
-        # only the trainable (last) column is optimised; built after add_column so it holds the new column
-        # fused: one kernel per step for all parameters (half the optimizer time of the per-tensor loop on CPU)
-        trainable = list(model.trainable_parameters())
-        optimizer = torch.optim.Adam(trainable, lr=args.learning_rate, eps=1e-5, fused=True)
-        column = model.num_columns  # 1-based number of the trained column
-        kl_coeff = args.kl_coeff
-        if optimizer_start == "continued":  # the same column's Adam moments, step count and beta go on
-            optimizer.load_state_dict(continued_optimizer_state(parent, model, args.init_checkpoint))
-            for group in optimizer.param_groups:  # the parent's lr came with its state: this run's is the flag's
-                group["lr"] = args.learning_rate
-            kl_coeff = continued_kl_coeff(parent, args.init_checkpoint)
-
-        lineage = {"mode": mode, "parent_checkpoint": args.init_checkpoint,
-                   "parent_checkpoint_sha256": parent_sha256,
-                   "memento_buffer": args.memento_buffer, "memento_buffer_sha256": buffer_sha256,
-                   "foreign_buffer": foreign_buffer,
-                   # continued: the parent's Adam state and beta; reset (--reset-optimizer) or new: fresh ones
-                   "optimizer_and_kl_coeff": optimizer_start, "kl_coeff_start": kl_coeff,
-                   "parent_lineage": parent.get("lineage") if parent else None}
-
-        # ---- run folder, state, wandb
-        # game_steps/game_scores: every finished game (the plateau rule's input, kept whole so that a resume with
-        # another --plateau-window-steps still has it); plateau_checks: PlateauCheck dicts; candidates: written ones
-        state = {"global_step": 0, "update": 0, "kl_coeff": kl_coeff, "best_score": -math.inf,
-                 "best_update": None, "plateau_step": None, "recent_scores": [], "game_steps": [], "game_scores": [],
-                 "plateau_checks": [], "candidates": [], "wandb_id": None, "episodes": 0}
-        if resume_ckpt is not None:
-            run_dir = Path(args.resume).parent
-            optimizer.load_state_dict(resume_ckpt["optimizer"])
-            state.update(resume_ckpt["train_state"])
-            lineage = resume_ckpt["lineage"]
-            rng = resume_ckpt["rng"]
-            torch.set_rng_state(rng["torch_per_rank"][ranks.rank] if ranks.distributed else rng["torch"])
-            # the updates after the checkpoint are run again: their records (a crash's) must not appear twice
-            dropped = drop_records_after(run_dir / "metrics.jsonl", state["global_step"]) if ranks.is_main else 0
-            if dropped:
-                print(f"resume: dropped {dropped} metrics.jsonl records past step {state['global_step']:,} "
-                      f"(written after {args.resume})", flush=True)
-            # and the candidate checkpoints those updates wrote: they are written again, each listed once
-            gone = drop_candidates_after(run_dir, state["global_step"], state["candidates"]) if ranks.is_main else []
-            if gone:
-                print(f"resume: deleted {len(gone)} candidate checkpoint(s) past step {state['global_step']:,} "
-                      f"({', '.join(gone)}; written after {args.resume}, written again)", flush=True)
-        else:
-            # rank 0's name for all ranks: the default one holds the time, which differs between processes
-            run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-            run_name = all_gather(ranks, run_name)[0]
-            run_dir = Path("runs") / run_name
-            if any_rank(ranks, run_dir.exists()):  # every rank looked before rank 0 makes it
-                raise SystemExit(f"error: {run_dir}: run folder exists already (--resume {run_dir}/latest.pt "
-                                 f"continues it; --run-name picks another)")
-            if ranks.is_main:
-                run_dir.mkdir(parents=True)
-        if ranks.is_main:
-            atomic_write(run_dir / "args.json", lambda f: f.write(json.dumps(asdict(args), indent=2).encode()))
-        wandb_run = None
-        if ranks.is_main:
-            import wandb
-
-            wandb_run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, name=run_dir.name,
-                                   group=args.wandb_group, job_type=args.wandb_job_type,
-                                   dir=str(run_dir), mode=args.wandb_mode, id=state["wandb_id"], resume="allow",
-                                   config={**asdict(args), "mode": mode, "column": column, "lineage": lineage,
-                                           "env_info": envs.env_info, "world_size": ranks.world_size},
-                                   settings=wandb.Settings(quiet=True))
-            state["wandb_id"] = wandb_run.id
-            wandb_run.define_metric("global_step")
-            wandb_run.define_metric("*", step_metric="global_step")
-        metrics = MetricsLog(run_dir / "metrics.jsonl" if ranks.is_main else None, wandb_run)
-
-        # ---- rollout storage
-        if len(obs_shape) == 3:  # frames stored channels-last, the convs' layout: no conversion per minibatch
-            c, h, w = obs_shape
-            obs = torch.zeros((args.num_steps, num_envs, h, w, c), dtype=torch.uint8, device=device
-                              ).permute(0, 1, 4, 2, 3)
-        else:
-            obs = torch.zeros((args.num_steps, num_envs, *obs_shape), device=device)
-        actions = torch.zeros((args.num_steps, num_envs), dtype=torch.long, device=device)
-        old_logits = torch.zeros((args.num_steps, num_envs, num_actions), device=device)
-        rewards, dones, values = (torch.zeros((args.num_steps, num_envs), device=device) for _ in range(3))
-
-        if resume_ckpt is not None and resume_ckpt.get("env_states"):
-            # the games continue exactly where the interrupted run left them (latest.pt: all ranks' envs in order)
-            mine = resume_ckpt["env_states"][ranks.rank * num_envs:(ranks.rank + 1) * num_envs]
-            next_obs_np = envs.restore_states(list(range(num_envs)), env_states_from_checkpoint(mine))
-        else:
-            next_obs_np, _ = envs.reset(seed=args.seed + ranks.rank * num_envs)
-        next_obs = torch.as_tensor(next_obs_np, device=device).clone()
-        lateral_store = None  # per layer: the frozen columns' activations (concatenated) over the whole batch
-        recent_scores = collections.deque(state["recent_scores"], maxlen=args.score_window_episodes)
-        num_updates = args.total_timesteps // args.batch_size
-
-        latest_update = state["update"] if resume_ckpt is not None else None  # the update latest.pt holds
-
-        def save(name: str) -> None:
-            nonlocal latest_update
-            state["recent_scores"] = list(recent_scores)
-            env_states = None
-            if name == "latest.pt" and hasattr(envs, "clone_states"):
-                try:
-                    env_states = env_states_to_checkpoint(envs.clone_states(list(range(num_envs))))
-                except Exception as e:  # e.g. workers gone after a crash: still write the model
-                    print(f"warning: env states not saved ({e}); a resume starts new games", file=sys.stderr)
-            rng = {"torch": torch.get_rng_state()}
-            if ranks.distributed:  # every rank's games and RNG stream, so that a resume continues exactly
-                gathered = all_gather(ranks, (env_states, rng["torch"], parameters_sha256(trainable)))
-                if len({digest for _, _, digest in gathered}) > 1:
-                    raise RuntimeError(f"the torchrun ranks' parameters differ at update {state['update']} (sha256 "
-                                       f"{', '.join(d[:12] for _, _, d in gathered)}): a bug, not saved")
-                env_states = (None if any(e is None for e, _, _ in gathered)
-                              else [s for e, _, _ in gathered for s in e])
-                rng["torch_per_rank"] = [r for _, r, _ in gathered]
-            if ranks.is_main:
-                save_checkpoint(run_dir / name, model, env=envs.env_info, column=column, mode=mode,
-                                args=asdict(args), optimizer=optimizer.state_dict(), kl_coeff=state["kl_coeff"],
-                                global_step=state["global_step"], update=state["update"], train_state=dict(state),
-                                rng=rng, lineage=lineage, env_states=env_states, world_size=ranks.world_size)
-            if name == "latest.pt":
-                latest_update = state["update"]
-
-        log = print if ranks.is_main else lambda *a, **k: None  # progress lines from rank 0 only
-        log(f"{mode} | {env_id} | column {column}/{model.num_columns} | {num_updates} updates of "
-            f"{args.batch_size} steps | run dir {run_dir}"
-            + (f" | {ranks.world_size} processes of {num_envs} envs" if ranks.distributed else ""), flush=True)
-        if budget_line(args.total_timesteps, args.batch_size):
-            log(budget_line(args.total_timesteps, args.batch_size), flush=True)
-        if optimizer_start == "continued":
-            log(f"continuing the Adam state and beta {kl_coeff:.3g} of {args.init_checkpoint} (--reset-optimizer "
-                f"starts fresh ones)", flush=True)
-        elif optimizer_start == "reset":
-            log(f"--reset-optimizer: a fresh Adam and beta {kl_coeff:.3g} (--kl-coeff), not "
-                f"{args.init_checkpoint}'s", flush=True)
-        min_games = args.plateau_min_games or args.score_window_episodes
-        candidate_every = args.plateau_window_steps if args.candidate_every_steps == 0 else args.candidate_every_steps
+        run = start_run(stage, ranks, device, envs)
+        state = run.state
+        rollout = new_rollout(args, run.num_envs, envs.single_observation_space.shape,
+                              int(envs.single_action_space.n), device)
+        next_obs = first_observations(run, stage)
+        announce(run, stage)
         # torchrun forwards a signal to its workers that SLURM sends them as well: there only SIGINT twice aborts
         stop = StopFlag(repeated_sigterm_aborts=not ranks.distributed)
         start_time, start_step = time.time(), state["global_step"]
-        last_losses: dict = {}
+        losses: dict = {}
         update_times = collections.deque(maxlen=ETA_WINDOW_UPDATES)
         at_update_boundary = True  # False while an update is half done: such a state is never written
         try:
-            while state["update"] < num_updates and not stop_agreed(stop, ranks):
+            while state["update"] < run.num_updates and not stop_agreed(stop, ranks):
                 at_update_boundary = False
                 state["update"] += 1
                 update_start = time.time()
                 if args.anneal_lr:
-                    optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (state["update"] - 1) / num_updates)
+                    run.optimizer.param_groups[0]["lr"] = args.learning_rate * (
+                        1.0 - (state["update"] - 1) / run.num_updates)
 
-                # ---- rollout: num_steps agent steps in each env with the trained column
-                model.eval()
-                finished = []  # this rank's games that ended: (global_step, return, score, length)
-                for step in range(args.num_steps):
-                    obs[step] = next_obs
-                    with torch.no_grad():
-                        # the frozen columns' activations: for this step's action, and kept for every epoch
-                        logits, value, laterals = model.forward_with_laterals(obs[step])
-                        # = Categorical(logits).sample() without the distribution object's checks (~1 ms a step)
-                        action = torch.multinomial(torch.softmax(logits, -1), 1).squeeze(1)
-                        if laterals is not None:
-                            if lateral_store is None:
-                                lateral_store = [torch.empty(
-                                    (batch_size, *h.shape[1:]), device=device,
-                                    memory_format=torch.channels_last if h.dim() == 4 else torch.contiguous_format)
-                                    for h in laterals]
-                            rows = slice(step * num_envs, (step + 1) * num_envs)  # = rows of batch.obs
-                            for h, store in zip(laterals, lateral_store):
-                                store[rows] = h
-                    actions[step], values[step], old_logits[step] = action, value, logits
-                    next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
-                    state["global_step"] += args.num_envs  # agent steps over all ranks
-                    next_obs = torch.as_tensor(next_obs_np, device=device)  # a fresh array from the vector env
-                    rewards[step] = torch.as_tensor(reward, device=device, dtype=torch.float32)
-                    dones[step] = torch.as_tensor(np.logical_or(terminated, truncated), device=device,
-                                                  dtype=torch.float32)
-                    if "episode" in infos:
-                        episode = infos["episode"]
-                        for i in np.flatnonzero(infos["_episode"]):
-                            finished.append((state["global_step"], float(episode["r"][i]),
-                                             float(episode["score"][i]), int(episode["l"][i])))
-                # every rank's games, in step order (rank by rank within a step): all ranks then hold the same
-                # smoothed score, so best.pt, the plateau and the stop decision agree
-                games = sorted(((g, r) for r, mine in enumerate(all_gather(ranks, finished)) for g in mine),
-                               key=lambda game: game[0][0])
-                for (step_of_end, episodic_return, score, length), rank in games:
-                    recent_scores.append(score)
-                    state["game_steps"].append(step_of_end)
-                    state["game_scores"].append(score)
-                    state["episodes"] += 1
-                    metrics.log(step_of_end, {"charts/episodic_return": episodic_return, "charts/game_score": score,
-                                              "charts/episodic_length": length,
-                                              **({"rank": rank} if ranks.distributed else {})})
-
+                next_obs, finished = collect_rollout(run, rollout, next_obs)
+                record_games(run, finished)
                 rollout_seconds = time.time() - update_start
-                # log pi_old(a|s) of the whole fragment in one op (not one per step)
-                logprobs = torch.log_softmax(old_logits, -1).gather(2, actions[..., None]).squeeze(2)
-
-                # ---- GAE (the frame-cap truncation is treated as an episode end, as in CleanRL)
-                with torch.no_grad():
-                    next_value = model(next_obs)[1]
-                advantages, returns = compute_gae(rewards, values, dones, next_value, args.gamma, args.gae_lambda)
-
-                # ---- PPO update of the trainable column
-                b_advantages = advantages.reshape(-1)
-                if args.norm_adv:  # RLlib standardises over the whole train batch (all ranks' rows)
-                    mean, std = global_mean_std(b_advantages, ranks)
-                    b_advantages = (b_advantages - mean) / (std + 1e-8)
-                # frames stay channels-last through every gather (a view); the frozen columns' activations from the
-                # rollout serve every epoch (no recomputation)
-                batch = RolloutBatch(obs=obs.reshape(-1, *obs_shape), laterals=lateral_store,
-                                     actions=actions.reshape(-1), logprobs=logprobs.reshape(-1),
-                                     old_logits=old_logits.reshape(-1, num_actions), advantages=b_advantages,
-                                     returns=returns.reshape(-1), values=values.reshape(-1))
-
-                model.train()
-                for epoch in range(args.update_epochs):
-                    epoch_kls, epoch_stats = [], collections.defaultdict(list)
-                    # this rank's share of each minibatch: minibatch_size / world_size of its own rows
-                    for mb in torch.randperm(batch_size, device=device).split(minibatch_size):
-                        loss, stats = ppo_loss(model, batch, mb, state["kl_coeff"], args)
-                        optimizer.zero_grad()
-                        loss.backward()
-                        average_gradients(trainable, ranks)  # every rank steps Adam with the same gradient
-                        if args.max_grad_norm is not None:
-                            torch.nn.utils.clip_grad_norm_(trainable, args.max_grad_norm)
-                        optimizer.step()
-
-                        epoch_kls.append(stats["kl"])
-                        for k, v in stats.items():
-                            if k != "kl":
-                                epoch_stats[k].append(v)
-
+                batch = rollout_batch(run, rollout, next_obs)
+                epoch_kls, epoch_stats = ppo_update(run, batch)
                 sgd_seconds = time.time() - update_start - rollout_seconds
-                # beta from the mean KL of the last epoch (RLlib's sampled KL): RLlib's rule or eq. 2.32
-                # (the mean over ranks: every rank ran as many minibatches of the same size)
-                means = all_mean(ranks, [float(np.mean(epoch_kls))] + [float(np.mean(v)) for v in epoch_stats.values()])
-                measured_kl = means[0]
-                kl_coeff_used = state["kl_coeff"]
-                state["kl_coeff"] = KL_ADAPTATION[args.kl_adaptation](state["kl_coeff"], measured_kl, args.kl_target)
 
-                # ---- logging, best checkpoint, plateau
+                # beta after the update: RLlib's rule or eq. 2.32 (--kl-adaptation)
+                measured_kl, losses = last_epoch_means(ranks, epoch_kls, epoch_stats)
+                kl_coeff_used = state["kl_coeff"]
+                state["kl_coeff"] = KL_ADAPTATION[args.kl_adaptation](kl_coeff_used, measured_kl, args.kl_target)
+
+                # bookkeeping: the update's metrics, best.pt, the plateau rule, a candidate, latest.pt
                 explained_var = global_explained_variance(batch.values, batch.returns, ranks)
                 sps = int((state["global_step"] - start_step) / (time.time() - start_time))
-                last_losses = {f"losses/{k}": v for k, v in zip(epoch_stats, means[1:])}
-                update_metrics = {**last_losses, "losses/explained_variance": explained_var,
-                                  "ppo/kl": measured_kl, "ppo/kl_coeff": kl_coeff_used,
-                                  "charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
-                                  "pnn/column": column, "perf/update_seconds": time.time() - update_start,
-                                  "perf/rollout_seconds": rollout_seconds, "perf/sgd_seconds": sgd_seconds}
-                for name, p in model.columns[-1].named_parameters():
-                    if name.endswith("alpha"):
-                        for t, a in enumerate(p.detach().cpu().tolist()):
-                            update_metrics[f"pnn/alpha/{name[:-len('.alpha')]}/from_column_{t + 1}"] = a
-                smoothed = float(np.mean(recent_scores)) if recent_scores else None
-                if smoothed is not None:
-                    update_metrics["charts/smoothed_game_score"] = smoothed
-                # best.pt from a full window only: the mean of a handful of early games is noise
-                if len(recent_scores) == args.score_window_episodes:
-                    if smoothed > state["best_score"]:  # strict: best.pt is the EARLIEST update at the max (Fig. 3.2a)
-                        state["best_score"], state["best_update"] = smoothed, state["update"]
-                        save("best.pt")
-                # the plateau rule at each window boundary this update passed (Fig. 3.2a, tested instead of by eye)
-                update_start_step = state["global_step"] - args.batch_size
-                for boundary in check_boundaries(update_start_step, state["global_step"], args.plateau_window_steps):
-                    check = plateau_check(state["game_steps"], state["game_scores"], boundary,
-                                          args.plateau_window_steps, min_games, args.plateau_min_improvement)
-                    state["plateau_checks"].append(asdict(check))
-                    update_metrics.update({f"plateau/{k}": (float(v) if isinstance(v, bool) else v)
-                                           for k, v in asdict(check).items() if v is not None})
-                    if state["plateau_step"] is None and plateau_reached(state["plateau_checks"]):
-                        state["plateau_step"] = state["global_step"]
-                        update_metrics["plateau/plateau_step"] = state["plateau_step"]
-                        log(f"plateau detected at step {state['plateau_step']:,}: mean game score "
-                            f"{check.mean_recent:.1f} over the {check.games_recent} games of the last "
-                            f"{args.plateau_window_steps:,} agent steps, {check.mean_previous:.1f} before "
-                            f"(improvement {check.improvement:+.1%}, 95% upper bound {check.upper_bound:+.1%} < "
-                            f"{args.plateau_min_improvement:.1%}, the second check in a row); best smoothed "
-                            f"{state['best_score']:.1f} (update {state['best_update']})", flush=True)
-                        if args.stop_on_plateau:
-                            stop.requested = True
-                # a candidate checkpoint for the independent evaluation that chooses the next stage's start
-                if candidate_every > 0 and (state["global_step"] // candidate_every
-                                            > update_start_step // candidate_every):
-                    state["candidates"].append({"path": candidate_name(state["global_step"]),
-                                                "global_step": state["global_step"], "update": state["update"],
-                                                "smoothed_game_score": smoothed})
-                    save(candidate_name(state["global_step"]))
-                metrics.log(state["global_step"], update_metrics)
+                smoothed = float(np.mean(run.recent_scores)) if run.recent_scores else None
+                metrics = update_metrics(run, losses, measured_kl, kl_coeff_used, explained_var, sps,
+                                         {"update": time.time() - update_start, "rollout": rollout_seconds,
+                                          "sgd": sgd_seconds}, smoothed)
+                save_best(run, smoothed)
+                if check_plateau(run, metrics):
+                    stop.requested = True
+                save_candidate(run, smoothed)
+                run.metrics.log(state["global_step"], metrics)
                 if state["update"] % args.save_every_updates == 0:
-                    save("latest.pt")
+                    save(run, "latest.pt")
                 at_update_boundary = True
 
                 update_times.append(time.time() - update_start)
-                eta = (num_updates - state["update"]) * float(np.mean(update_times))
-                log(f"update {state['update']}/{num_updates} | step {state['global_step']:,} | score "
-                      f"{'-' if smoothed is None else f'{smoothed:.1f}'} (mean of last {len(recent_scores)}/"
-                      f"{args.score_window_episodes} ep, {state['episodes']} ep done) | SPS {sps} | "
-                      f"kl {measured_kl:.4f} beta {kl_coeff_used:.3g} | ETA {format_duration(eta)}", flush=True)
+                eta = (run.num_updates - state["update"]) * float(np.mean(update_times))
+                run.log(progress_line(run, smoothed, sps, measured_kl, kl_coeff_used, eta), flush=True)
         finally:
             stop.restore()
             if at_update_boundary:  # at exit, first Ctrl-C included: the next run can --resume from it
-                save("latest.pt")
+                save(run, "latest.pt")
             else:  # aborted mid-update (second Ctrl-C, crash): a half-done update is never written
-                kept = "no latest.pt yet" if latest_update is None else f"latest.pt keeps update {latest_update}"
+                kept = ("no latest.pt yet" if run.latest_update is None
+                        else f"latest.pt keeps update {run.latest_update}")
                 print(f"aborted in update {state['update']}: not saved, {kept}", file=sys.stderr, flush=True)
-            metrics.close()
-            if wandb_run is not None:
-                wandb_run.finish()
-
-        frozen_unchanged = all(
-            all(torch.equal(v, parent_columns[c][k]) for k, v in model.columns[c].state_dict().items())
-            for c in range(len(parent_columns)))
-        summary = {"run_dir": str(run_dir), "mode": mode, "column": column, "global_step": state["global_step"],
-                   "updates": state["update"], "best_score": state["best_score"], "best_update": state["best_update"],
-                   "plateau_step": state["plateau_step"], "frozen_columns_unchanged": frozen_unchanged,
-                   "candidates": [str(run_dir / c["path"]) for c in state["candidates"]],
-                   # a stop on the plateau (--stop-on-plateau) is a finished run, not an interruption
-                   "interrupted": (stop.requested and state["update"] < num_updates
-                                   and not (args.stop_on_plateau and state["plateau_step"] is not None)),
-                   **last_losses}
-        best = (f"best smoothed game score {state['best_score']:.1f} at update {state['best_update']} -> "
-                f"{run_dir / 'best.pt'}" if state["best_update"] is not None else
-                f"no best.pt (it needs {args.score_window_episodes} finished games, --score-window-episodes)")
-        log(f"\n{'interrupted' if summary['interrupted'] else 'done'}: {mode}, column {column} of {env_id}; "
-              f"this session {state['global_step'] - start_step:,} agent steps in "
-              f"{format_duration(time.time() - start_time)}; run total {state['global_step']:,} of "
-              f"{args.total_timesteps:,} agent steps; {best}; latest -> {run_dir / 'latest.pt'}"
-              + ("" if frozen_unchanged else " (WARNING: frozen columns changed)")
-              + (f"\ncurves: wandb leet {run_dir / 'wandb'}" if args.wandb_mode != "disabled" else
-                 f"\ncurves: {run_dir / 'metrics.jsonl'} (wandb disabled)")
-              + "; tables and Fig. 4.3 of several runs: python report.py <pipeline or run folders>", flush=True)
-        return summary
+            run.metrics.close()
+            if run.wandb_run is not None:
+                run.wandb_run.finish()
+        return finish(run, stop, losses, state["global_step"] - start_step, time.time() - start_time)
     finally:
         envs.close()
         torch.set_num_threads(previous_threads)
-        if ranks.distributed:
-            import torch.distributed as dist
-
-            dist.destroy_process_group()
+        leave_ranks(ranks)
 
 
-# ----- command line: --help in Args' sections, the flags flat as CleanRL's -----------------------------------------
+# ----- command line: --help in Args' sections, the flags flat as CleanRL's (cli.py) ---------------------------------
 # the first field of each section of Args (as its comments divide it) -> the --help group it opens and its title
 HELP_SECTIONS = {"exp_name": ("run", "Run, logging and hardware"),
                  "env_id": ("stage", "Game and stage inputs (the five modes: base, continued base, Memento-PNN, "
@@ -1257,69 +1335,27 @@ HELP_UNSET = {"run_name": "{env_id}__{exp_name}__{seed}__{unix time}, as CleanRL
 METAVARS = {"run_name": "NAME", "wandb_entity": "STR", "wandb_group": "STR", "wandb_job_type": "STR",
             "env_id": "ID", "init_checkpoint": "PATH", "memento_buffer": "PATH", "resume": "PATH",
             "max_grad_norm": "FLOAT", "device": "{auto,cpu,cuda,cuda:N}", "plateau_min_games": "INT"}
-# --add-column / --no-add-column: two flags for one field of three values (unset: what --memento-buffer implies);
-# tyro would render bool | None as "--add-column {None,True,False}"
-NO_ADD_COLUMN_HELP = "keep training --init-checkpoint's last column (see --add-column)"
-
-
-def field_docstrings(cls) -> dict[str, str]:
-    """The docstring under each field of a dataclass (what tyro shows as help), read from its source."""
-    import ast
-    import inspect
-
-    body = ast.parse(inspect.getsource(cls)).body[0].body
-    return {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
-            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}
-
-
-def cli_sections() -> type:
-    """Args as one dataclass per section, each a --help group whose flags keep their flat names."""
-    import typing
-    from dataclasses import field, fields, make_dataclass
-
-    hints, docs = typing.get_type_hints(Args, include_extras=True), field_docstrings(Args)
-    groups: dict[str, tuple[str, list]] = {}
-    for f in fields(Args):
-        if f.name in HELP_SECTIONS:
-            groups[HELP_SECTIONS[f.name][0]] = (HELP_SECTIONS[f.name][1], [])
-        unset = f"(default: {HELP_UNSET[f.name]})" if f.name in HELP_UNSET else None
-        marker = tyro.conf.arg(help=docs[f.name], metavar=METAVARS.get(f.name), help_behavior_hint=unset)
-        if f.name == "add_column":
-            no_marker = tyro.conf.arg(help=NO_ADD_COLUMN_HELP, help_behavior_hint="")
-            list(groups.values())[-1][1].extend([
-                ("add_column", Annotated[bool, tyro.conf.FlagCreatePairsOff, marker], field(default=False)),
-                ("no_add_column", Annotated[bool, tyro.conf.FlagCreatePairsOff, no_marker], field(default=False))])
-            continue
-        list(groups.values())[-1][1].append((f.name, Annotated[hints[f.name], marker], field(default=f.default)))
-    # CleanRL's --track: a command-line spelling of --wandb-mode online, not a field of Args
-    track = tyro.conf.arg(help="CleanRL's --track: the same as --wandb-mode online")
-    groups["run"][1].insert(groups["run"][1].index(next(x for x in groups["run"][1] if x[0] == "wandb_mode")),
-                            ("track", Annotated[bool, track], field(default=False)))
-    sections = []
-    for name, (title, section_fields) in groups.items():
-        section = make_dataclass(name, section_fields)
-        section.__doc__ = title
-        sections.append((name, Annotated[section, tyro.conf.OmitArgPrefixes], field(default_factory=section)))
-    return make_dataclass("ppo_pnn_memento", sections)
+# --add-column / --no-add-column: two flags for one field of three values (unset: what --memento-buffer implies)
+FLAG_PAIRS = {"add_column": "keep training --init-checkpoint's last column (see --add-column)"}
+# CleanRL's --track: a command-line spelling of --wandb-mode online, not a field of Args (shown before it)
+EXTRA_FLAGS = {"track": ("wandb_mode", "CleanRL's --track: the same as --wandb-mode online")}
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """The command line as Args (tyro, with the module docstring as the description)."""
-    from dataclasses import asdict as fields_of
-
     # the description is the docstring up to its last paragraph, which is for readers of the code
-    cli = tyro.cli(cli_sections(), args=argv, description=__doc__.split("\nRead top to bottom")[0])
-    flat = {k: v for section in fields_of(cli).values() for k, v in section.items()}
-    add_column, no_add_column = flat["add_column"], flat.pop("no_add_column")
-    if add_column and no_add_column:
-        raise SystemExit("error: --add-column adds a new column, --no-add-column keeps training the last one: "
-                         "pass one")
-    flat["add_column"] = True if add_column else False if no_add_column else None
+    parsed = tyro.cli(cli.sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS, flag_pairs=FLAG_PAIRS,
+                                    extra_flags=EXTRA_FLAGS),
+                      args=argv, description=__doc__.split("\nRead top to bottom")[0])
+    flat = cli.flatten(parsed)
+    flat["add_column"] = cli.flag_pair(flat, "add_column", "error: --add-column adds a new column, --no-add-column "
+                                                           "keeps training the last one: pass one")
     if flat.pop("track"):
         if flat["wandb_mode"] == "disabled":
             raise SystemExit("error: --track logs to wandb online, --wandb-mode disabled turns it off: pass one")
         flat["wandb_mode"] = "online"
     return Args(**flat)
+
 
 
 if __name__ == "__main__":

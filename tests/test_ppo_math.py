@@ -8,7 +8,8 @@ from scipy import stats
 
 from ppo_pnn_memento import (KL_ADAPTATION, KL_COEFF_FLOOR, Args, adapt_kl_coeff, adapt_kl_coeff_rllib,
                              budget_line, check_boundaries, compute_gae, parse_args, plateau_check,
-                             plateau_reached, plateau_step, rank_seeds, stage_mode, take_rows)
+                             plateau_reached, plateau_step, stage_mode, take_rows)
+from ranks import rank_seeds
 
 
 def test_gae_matches_a_hand_computed_fragment():

@@ -17,14 +17,14 @@ Columns are indexed from 0 in code; command lines, logs and files number them fr
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from memento_env import atomic_write
 
 # Table 4.2: (filters, kernel, stride, ZeroPad2d (left, right, top, bottom)); the pads give 84->88 and 21->24
 # as in Appendix A.1, so the outputs are 21x21, 11x11 and 1x1.
@@ -335,19 +335,7 @@ def save_checkpoint(path: str | Path, model: PNN, **extra) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"model": {"architecture": model.architecture(),
                          "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}}, **extra}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # open()'s permissions, as the buffers get (not mkstemp's 0600)
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda f: torch.save(payload, f))
 
 
 def load_checkpoint(path: str | Path) -> dict:

@@ -624,11 +624,13 @@ def ppo_loss(model: PNN, batch: RolloutBatch, rows: torch.Tensor, kl_coeff: floa
     kl = (old_logp_all.exp() * (old_logp_all - new_logp_all)).sum(-1)  # KL(old || new), exact
 
     mb_adv = batch.advantages[rows]
+    # eq. 2.29-2.30: the clipped surrogate (negated: a loss)
     pg_loss = -torch.min(mb_adv * ratio, mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
     # RLlib (Ray 1.x) value clipping: the new value may move at most vf_clip from the old one
     old_values, returns = batch.values[rows], batch.returns[rows]
     v_clipped = old_values + (new_value - old_values).clamp(-args.vf_clip, args.vf_clip)
     v_loss = torch.max((new_value - returns) ** 2, (v_clipped - returns) ** 2).mean()
+    # eq. 2.31's penalty beta_k KL(old || new) on top of the clipped surrogate, as RLlib's loss
     loss = pg_loss + kl_coeff * kl.mean() + args.vf_coef * v_loss - args.ent_coef * entropy.mean()
     with torch.no_grad():
         stats = {"kl": kl.mean().item(), "policy_loss": pg_loss.item(), "value_loss": v_loss.item(),

@@ -1,4 +1,5 @@
-"""Tests for memento_env.py on real ROMs (Breakout; Phoenix = several lives + FIRE; Asterix = rewards > 1)."""
+"""Tests for memento_env.py with its Atari backend (atari_env.py) on real ROMs (Breakout; Phoenix = several lives +
+FIRE; Asterix = rewards > 1)."""
 
 import json
 import os

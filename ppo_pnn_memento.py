@@ -574,8 +574,8 @@ def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
 
 # ----- speed only: the same results, sooner -------------------------------------------------------------------------
 def keep_freed_memory() -> None:
-    """glibc hands large freed blocks back to the OS and page-faults them in again at the next minibatch (~35%
-    of a CPU update here); keep them in the heap instead."""
+    """glibc hands large freed blocks back to the OS and page-faults them in again at the next minibatch (~28%
+    of a column-1 CPU SGD step, benchmarks/bench_speed_tricks.py); keep them in the heap instead."""
     try:
         libc = ctypes.CDLL("libc.so.6")
         libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD: serve blocks below 1 GiB from the heap
@@ -586,7 +586,7 @@ def keep_freed_memory() -> None:
 
 def take_rows(batch: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     """batch[rows] (same layout) as one index_select over a 2-D view of the rows: for channels-last frames and
-    activations ~10x faster than advanced indexing, which gathers element by element."""
+    activations ~10x faster than advanced indexing, which gathers element by element (9-15% of an SGD step)."""
     if batch.dim() == 4 and batch.is_contiguous(memory_format=torch.channels_last):
         n, c, h, w = batch.shape
         flat = batch.permute(0, 2, 3, 1).reshape(n, h * w * c)  # a view: the rows are contiguous (h, w, c)

@@ -999,6 +999,8 @@ class Pipeline:
             print(f"  {label}: {', '.join(names)}", flush=True)
         for c, sel in self.record["selections"].items():
             k = int(c[1:])
+            if k >= self.args.contexts:  # the last context's pick starts nothing (a longer rerun would use it)
+                continue
             if k == 1:
                 pick = sel["selected"][sel["chosen"]]
                 why = (f"mean {pick['mean']:.2f} [{pick['ci95'][0]:.2f}, {pick['ci95'][1]:.2f}] over "

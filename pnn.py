@@ -69,26 +69,12 @@ class PNNBlock(nn.Module):
         return torch.relu_(x) if self.relu else x
 
     def layer(self, weight: torch.Tensor, bias: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """W's geometry applied with `weight`: Linear, or ZeroPad2d + Conv2d computed the cheapest exact way."""
+        """W's geometry applied with `weight`: Linear, or ZeroPad2d + Conv2d (a symmetric pad done by the conv itself)."""
         if weight.dim() == 2:
             return F.linear(x, weight, bias)
         left, right, top, bottom = self.pad
-        if (x.shape[-2] + top + bottom, x.shape[-1] + left + right) == tuple(weight.shape[-2:]):
-            # the kernel covers the whole input (conv3: 11x11 on 11x11): a matrix product, contracted in (H, W, C)
-            # order so that channels-last input and weight flatten as views (2026-12-16: within noise, <5%; issue 23)
-            x = F.pad(x, self.pad) if any(self.pad) else x
-            return F.linear(x.permute(0, 2, 3, 1).flatten(1), weight.permute(0, 2, 3, 1).flatten(1),
-                            bias)[:, :, None, None]
         if left == right == top == bottom:  # symmetric: the conv pads itself, no padded copy (~19% of a rollout)
             return F.conv2d(x, weight, bias, self.W.stride, padding=left)
-        if x.device.type == "cpu":
-            # asymmetric (conv2's (1, 2, 1, 2)): the conv pads max(top, bottom) and max(left, right) itself and the
-            # kernel gets zero rows/columns on the sides padded less: the same windows and sums (bitwise on CPU)
-            # without a padded copy of the input and its gradient (~10% of a column-1 SGD step when added; on
-            # 2026-12-16 within noise, <5%: benchmarks/README.md; measured on CPU only, so GPUs keep the padded copy)
-            pad_h, pad_w = max(top, bottom), max(left, right)
-            weight = F.pad(weight, (pad_w - left, pad_w - right, pad_h - top, pad_h - bottom))
-            return F.conv2d(x, weight, bias, self.W.stride, padding=(pad_h, pad_w))
         return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)
 
     def lateral(self, h_earlier: torch.Tensor) -> torch.Tensor:

@@ -224,8 +224,8 @@ def test_fast_forward_equals_the_plain_eq_3_1(obs_shape, batch):
 
 
 def test_fast_gradients_equal_the_plain_eq_3_1():
-    # the trainable column's gradients through the fast paths (zero-extended kernel for conv2's asymmetric
-    # ZeroPad2d, matrix product for conv3, concatenated adapters) match the plain layers'
+    # the trainable column's gradients through the fast paths (conv1's symmetric pad done by the conv, the
+    # concatenated adapters) match the plain layers'
     torch.manual_seed(5)
     model = PNN(ATARI, 6, 3, alpha_init=0.5)
     obs = atari_batch()
@@ -238,10 +238,11 @@ def test_fast_gradients_equal_the_plain_eq_3_1():
         torch.testing.assert_close(fast, plain, rtol=1e-4, atol=1e-6, msg=lambda m: f"{name}: {m}")
 
 
-@pytest.mark.parametrize("pad,stride,kernel", [((1, 2, 1, 2), 2, 4), ((2, 1, 2, 1), 2, 4), ((2, 0, 1, 3), 3, 3),
-                                               ((0, 3, 2, 0), 1, 5), ((1, 1, 0, 2), 2, 4)])
-def test_asymmetric_padding_equals_zero_pad_then_conv(pad, stride, kernel):
-    # PNNBlock.layer's padded conv without the padded copy: bitwise equal to ZeroPad2d + Conv2d on CPU
+@pytest.mark.parametrize("pad,stride,kernel", [((2, 2, 2, 2), 4, 8), ((0, 0, 0, 0), 1, 3), ((1, 2, 1, 2), 2, 4),
+                                               ((2, 1, 2, 1), 2, 4), ((2, 0, 1, 3), 3, 3), ((0, 3, 2, 0), 1, 5)])
+def test_layer_padding_equals_zero_pad_then_conv(pad, stride, kernel):
+    # PNNBlock.layer (a symmetric pad done by the conv itself, an asymmetric one as a padded copy): bitwise equal
+    # to the thesis's ZeroPad2d + Conv2d on CPU
     torch.manual_seed(6)
     block = PNNBlock(lambda: torch.nn.Conv2d(8, 16, kernel, stride), lambda: torch.nn.Conv2d(8, 8, 1), 0, True,
                      0.01, 1.0, pad)

@@ -191,11 +191,14 @@ def test_run_settings_reach_torch_wandb_and_the_env(monkeypatch, capsys):
     real_init = wandb.init
     monkeypatch.setattr(wandb, "init", lambda **kw: seen.update(kw) or real_init(**kw))
     threads = torch.get_num_threads()
+    torch.set_num_threads(3)  # not the run's 1 (tests/conftest.py starts every test process with 1)
     used = []  # torch's thread count inside the update (GAE runs between the rollout and the SGD)
     real_gae = ppo_pnn_memento.compute_gae
     monkeypatch.setattr(ppo_pnn_memento, "compute_gae", lambda *a: used.append(torch.get_num_threads()) or real_gae(*a))
     train(Args(**{**TINY, "total_timesteps": 64}, torch_threads=1, wandb_group="asterix", wandb_job_type="train_c1"))
-    assert set(used) == {1} and torch.get_num_threads() == threads  # set for the run, restored after it
+    restored = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    assert set(used) == {1} and restored == 3  # set for the run, restored after it
     assert seen["group"] == "asterix" and seen["job_type"] == "train_c1"
     out = capsys.readouterr().out
     assert "/100 ep, " in out and " ep done)" in out  # the window and the episodes done, not one number
@@ -216,15 +219,16 @@ def test_run_settings_reach_torch_wandb_and_the_env(monkeypatch, capsys):
 
 
 @pytest.fixture
-def two_torch_threads():
-    # other tests (the evaluator's) set 1 thread in this process; the learning check is measured with 2
+def one_torch_thread():
+    # a 64-unit MLP: a second thread only spin-waits (10,240 steps took 9.8 s with 1 thread, 142 s with 2 on a
+    # loaded 2-core VM), and the learning check must not depend on what else the machine runs
     previous = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
 
 
-def test_ppo_learns_cartpole(two_torch_threads):
+def test_ppo_learns_cartpole(one_torch_thread):
     summary = train(Args(env_id="CartPole-v1", num_envs=8, num_steps=128, num_minibatches=4, update_epochs=10,
                          total_timesteps=98_304, learning_rate=2.5e-3, anneal_lr=True, clip_coef=0.2,
                          kl_coeff=0.0, ent_coef=0.0, vf_coef=0.5, vf_clip=10.0, max_grad_norm=0.5,

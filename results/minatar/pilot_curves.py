@@ -1,7 +1,8 @@
 """The MinAtar base-agent pilots (one seed per game, the experiment's config): which games plateau within a CPU
-budget. Reads runs/<Game>_c1_base_s1/metrics.jsonl, writes pilots.md / pilots.json / pilots.png beside this file.
+budget. Reads runs/<Game>_c1_base_s1/metrics.jsonl, writes <name>.md / .json / .png beside this file (pilots.*).
 
     python results/minatar/pilot_curves.py --runs-dir /tmp/exp/runs
+    python results/minatar/pilot_curves.py --runs-dir runs --games Asterix Freeway --name plateau_lines
 """
 
 import json
@@ -22,11 +23,15 @@ GAMES = ("SpaceInvaders", "Breakout", "Asterix", "Seaquest", "Freeway")
 class Args:
     runs_dir: str = "runs"
     """folder holding <Game>_c1_base_s1 run folders"""
+    games: tuple[str, ...] = GAMES
+    """the games to read, in this order (a game without its run folder is left out)"""
+    name: str = "pilots"
+    """the outputs' file name: <name>.md / .json / .png beside this file"""
 
 
 def main(args: Args) -> None:
-    rows, fig = [], plt.figure(figsize=(10, 3.2))
-    for i, game in enumerate(GAMES):
+    rows, fig = [], plt.figure(figsize=(2 * len(args.games), 3.2))
+    for i, game in enumerate(args.games):
         path = Path(args.runs_dir) / f"{game}_c1_base_s1" / "metrics.jsonl"
         if not path.exists():
             continue
@@ -38,7 +43,7 @@ def main(args: Args) -> None:
                      "best_smoothed_score": round(best["charts/smoothed_game_score"], 2),
                      "best_step": best["global_step"], "plateau_step": plateau,
                      "final_smoothed_score": round(updates[-1]["charts/smoothed_game_score"], 2)})
-        ax = fig.add_subplot(1, len(GAMES), i + 1)
+        ax = fig.add_subplot(1, len(args.games), i + 1)
         ax.plot([r["global_step"] / 1e6 for r in updates], [r["charts/smoothed_game_score"] for r in updates], lw=1)
         if plateau:
             ax.axvline(plateau / 1e6, color="red", ls="--", lw=0.8)
@@ -47,15 +52,15 @@ def main(args: Args) -> None:
         ax.tick_params(labelsize=7)
     fig.axes[0].set_ylabel("game score (100-ep mean)", fontsize=8)
     fig.tight_layout()
-    fig.savefig(HERE / "pilots.png", dpi=110)
-    (HERE / "pilots.json").write_text(json.dumps(rows, indent=2) + "\n")
+    fig.savefig(HERE / f"{args.name}.png", dpi=110)
+    (HERE / f"{args.name}.json").write_text(json.dumps(rows, indent=2) + "\n")
     lines = ["| game | agent steps run | best smoothed score (step) | plateau detected at | final smoothed score |",
              "|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['game']} | {r['agent_steps']:,} | {r['best_smoothed_score']} ({r['best_step']:,}) | "
                      f"{'-' if r['plateau_step'] is None else format(r['plateau_step'], ',')} | "
                      f"{r['final_smoothed_score']} |")
-    (HERE / "pilots.md").write_text("\n".join(lines) + "\n")
+    (HERE / f"{args.name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -1085,7 +1085,11 @@ def check_stage_flags(args: Args) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
+    given = sys.argv[1:] if argv is None else argv
     try:
+        if args.env_ids and any(a == "--env-id" or a.startswith("--env-id=") for a in given):
+            raise PipelineError(f"--env-id {args.env_id} with --env-ids: expected one of them (--env-ids runs one "
+                                f"pipeline per game it names)")
         check_args(args)
         if args.env_ids:  # several games: one pipeline each, side by side
             import sweep

@@ -69,7 +69,7 @@ class PNNBlock(nn.Module):
         return torch.relu_(x) if self.relu else x
 
     def layer(self, weight: torch.Tensor, bias: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """W's geometry applied with `weight`: Linear, or ZeroPad2d + Conv2d (a symmetric pad done by the conv itself)."""
+        """W's geometry applied with `weight`: Linear, or ZeroPad2d + Conv2d (a symmetric pad done by the conv)."""
         if weight.dim() == 2:
             return F.linear(x, weight, bias)
         left, right, top, bottom = self.pad

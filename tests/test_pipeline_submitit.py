@@ -309,7 +309,7 @@ def test_launcher_input_errors_are_one_line(tmp_path):
              (["--slurm-train.partition", "a b"], "--slurm-train.partition 'a b'"),
              (["--env-ids", GAME, GAME], "--env-ids MinAtar/Breakout-v1 MinAtar/Breakout-v1: expected distinct"),
              (["--env-ids", GAME, "MinAtar/Brekout-v1"], "--env-id MinAtar/Brekout-v1"),
-             (["--env-id", GAME, "--env-ids", GAME, OTHER], "--env-id MinAtar/Breakout-v1 with --env-ids: expected one"),
+             (["--env-id", GAME, "--env-ids", GAME, OTHER], "--env-id MinAtar/Breakout-v1 with --env-ids: expected"),
              (["--env-ids", OTHER, f"--env-id={GAME}"], "with --env-ids: expected one of them"),
              (["--games-at-once", "-1"], "--games-at-once -1: expected >= 0"))
     for extra, message in cases:

@@ -69,12 +69,25 @@ class PNNBlock(nn.Module):
         return torch.relu_(x) if self.relu else x
 
     def layer(self, weight: torch.Tensor, bias: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """W's geometry applied with `weight`: Linear, or ZeroPad2d + Conv2d (a symmetric pad done by the conv)."""
+        """W's geometry applied with `weight`: Linear, or ZeroPad2d + Conv2d computed the cheapest exact way."""
         if weight.dim() == 2:
             return F.linear(x, weight, bias)
         left, right, top, bottom = self.pad
+        if (x.shape[-2] + top + bottom, x.shape[-1] + left + right) == tuple(weight.shape[-2:]):
+            # the kernel covers its whole input (Atari conv3 11x11, MinAtar's fully connected 8x8): a matrix product
+            # in (H, W, C) order, so channels-last input and weight flatten as views (issue 33: ~half a MinAtar step)
+            x = F.pad(x, self.pad) if any(self.pad) else x
+            return F.linear(x.permute(0, 2, 3, 1).flatten(1), weight.permute(0, 2, 3, 1).flatten(1),
+                            bias)[:, :, None, None]
         if left == right == top == bottom:  # symmetric: the conv pads itself, no padded copy (~19% of a rollout)
             return F.conv2d(x, weight, bias, self.W.stride, padding=left)
+        if x.device.type == "cpu":
+            # asymmetric (conv2's (1, 2, 1, 2)): the conv pads max(top, bottom) and max(left, right) and the kernel
+            # gets zero rows/columns on the sides padded less: the same windows and sums without a padded copy of
+            # the input and its gradient (measured on CPU only, so GPUs keep the padded copy; benchmarks/README.md)
+            pad_h, pad_w = max(top, bottom), max(left, right)
+            weight = F.pad(weight, (pad_w - left, pad_w - right, pad_h - top, pad_h - bottom))
+            return F.conv2d(x, weight, bias, self.W.stride, padding=(pad_h, pad_w))
         return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)
 
     def lateral(self, h_earlier: torch.Tensor) -> torch.Tensor:

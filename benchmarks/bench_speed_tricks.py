@@ -3,7 +3,8 @@
     python benchmarks/bench_speed_tricks.py                   # Atari network (Table 4.2), thesis minibatch 500
     python benchmarks/bench_speed_tricks.py --rounds 7 --steps 10
 
-The tricks (issue 23): pnn.PNNBlock.layer's symmetric pad done by the conv itself (no padded copy),
+The tricks (issue 23): the three paths of pnn.PNNBlock.layer that avoid a generic padded conv (a full-kernel
+layer as a matrix product; a symmetric pad done by the conv; an asymmetric pad moved into the kernel on CPU),
 ppo_pnn_memento.take_rows (one index_select instead of advanced indexing) and keep_freed_memory (glibc's mallopt).
 Each variant turns one trick off and times the same step: the minibatch gather (take_rows), forward, backward and
 Adam, of column 1 and of column 2 (on column 1's cached activations, as the trainer's SGD) and a column-1 rollout
@@ -61,10 +62,16 @@ class Args:
 
 
 def layer_without(trick: str):
-    """PNNBlock.layer with its symmetric-pad path replaced by the generic F.pad + conv2d."""
+    """PNNBlock.layer with one of its paths replaced by the generic F.pad + conv2d."""
     def layer(self, weight, bias, x):
-        if trick == "symmetric" and weight.dim() == 4 and any(self.pad) and len(set(self.pad)) == 1:
-            return F.conv2d(F.pad(x, self.pad), weight, bias, self.W.stride)
+        if weight.dim() == 2:
+            return F.linear(x, weight, bias)
+        left, right, top, bottom = self.pad
+        full = (x.shape[-2] + top + bottom, x.shape[-1] + left + right) == tuple(weight.shape[-2:])
+        symmetric = left == right == top == bottom
+        if (trick == "matmul" and full) or (trick == "symmetric" and symmetric and not full and any(self.pad)) \
+                or (trick == "asymmetric" and not symmetric and not full):
+            return F.conv2d(F.pad(x, self.pad) if any(self.pad) else x, weight, bias, self.W.stride)
         return REAL_LAYER(self, weight, bias, x)
     return layer
 
@@ -118,7 +125,7 @@ class Step:
 
 
 def with_variant(variant: str, measure):
-    if variant.startswith("no_") and variant[3:] == "symmetric":
+    if variant.startswith("no_") and variant[3:] in ("matmul", "symmetric", "asymmetric"):
         pnn.PNNBlock.layer = layer_without(variant[3:])
     elif variant == "no_take_rows":
         ppo_pnn_memento.take_rows = plain_take_rows
@@ -158,7 +165,7 @@ def main(args: Args) -> None:
           f"{args.minibatch_size} of {args.batch_size}, rollout batch {args.num_envs}", flush=True)
     # control: every trick on again, the noise floor of the ratios (as is no_take_rows for rollout_c1, which
     # gathers no minibatch)
-    variants = ["all_on", "no_symmetric", "no_take_rows", "control"]
+    variants = ["all_on", "no_matmul", "no_symmetric", "no_asymmetric", "no_take_rows", "control"]
     steps = {c: Step(args, c) for c in (1, 2)}
     measures = {"sgd_c1": steps[1].sgd_seconds, "sgd_c2": steps[2].sgd_seconds,
                 "rollout_c1": steps[1].rollout_seconds}

@@ -224,8 +224,8 @@ def test_fast_forward_equals_the_plain_eq_3_1(obs_shape, batch):
 
 
 def test_fast_gradients_equal_the_plain_eq_3_1():
-    # the trainable column's gradients through the fast paths (conv1's symmetric pad done by the conv, the
-    # concatenated adapters) match the plain layers'
+    # the trainable column's gradients through the fast paths (conv1's symmetric pad done by the conv, conv2's
+    # asymmetric pad in the kernel, conv3 as a matrix product, the concatenated adapters) match the plain layers'
     torch.manual_seed(5)
     model = PNN(ATARI, 6, 3, alpha_init=0.5)
     obs = atari_batch()
@@ -241,8 +241,8 @@ def test_fast_gradients_equal_the_plain_eq_3_1():
 @pytest.mark.parametrize("pad,stride,kernel", [((2, 2, 2, 2), 4, 8), ((0, 0, 0, 0), 1, 3), ((1, 2, 1, 2), 2, 4),
                                                ((2, 1, 2, 1), 2, 4), ((2, 0, 1, 3), 3, 3), ((0, 3, 2, 0), 1, 5)])
 def test_layer_padding_equals_zero_pad_then_conv(pad, stride, kernel):
-    # PNNBlock.layer (a symmetric pad done by the conv itself, an asymmetric one as a padded copy): bitwise equal
-    # to the thesis's ZeroPad2d + Conv2d on CPU
+    # PNNBlock.layer (a symmetric pad done by the conv itself, an asymmetric one moved into the kernel): bitwise
+    # equal to the thesis's ZeroPad2d + Conv2d on CPU
     torch.manual_seed(6)
     block = PNNBlock(lambda: torch.nn.Conv2d(8, 16, kernel, stride), lambda: torch.nn.Conv2d(8, 8, 1), 0, True,
                      0.01, 1.0, pad)
@@ -252,3 +252,20 @@ def test_layer_padding_equals_zero_pad_then_conv(pad, stride, kernel):
         plain = block.W(torch.nn.functional.pad(x, pad))
     assert fast.shape == plain.shape
     assert torch.equal(fast, plain)
+
+
+@pytest.mark.parametrize("in_hw,pad,kernel", [(8, (0, 0, 0, 0), 8), (11, (0, 0, 0, 0), 11), (9, (0, 1, 0, 1), 10)])
+def test_whole_input_kernel_equals_zero_pad_then_conv(in_hw, pad, kernel):
+    # the kernel that covers its whole input (MinAtar's fully connected 8x8, Atari conv3 11x11) is computed as a
+    # matrix product: the same output and gradients as ZeroPad2d + Conv2d, up to float summation order
+    torch.manual_seed(7)
+    block = PNNBlock(lambda: torch.nn.Conv2d(16, 32, kernel, 1), lambda: torch.nn.Conv2d(16, 16, 1), 0, True,
+                     0.01, 1.0, pad)
+    x = torch.relu(torch.randn(6, 16, in_hw, in_hw)).contiguous(memory_format=torch.channels_last).requires_grad_()
+    fast = block.layer(block.W.weight, block.W.bias, x)
+    plain = block.W(torch.nn.functional.pad(x, pad))
+    assert fast.shape == plain.shape == (6, 32, 1, 1)
+    torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5)
+    grads = [torch.autograd.grad((out ** 2).sum(), (x, block.W.weight)) for out in (fast, plain)]
+    for fast_grad, plain_grad in zip(*grads):
+        torch.testing.assert_close(fast_grad, plain_grad, rtol=1e-4, atol=1e-5)

@@ -82,7 +82,9 @@ CODE_FILES = ("pipeline.py", "ppo_pnn_memento.py", "evaluate_memento_buffer.py",
               "pnn.py", "stats.py", "report.py", "stage_jobs.py", "sweep.py")
 # the agents of the whole-game test, in table order (report.py's names)
 WHOLE_GAME_AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "memento_pnn_score",
-                     "memento_pnn_learned")
+                     "memento_pnn_learned", "fresh_memento_score")
+# the whole-game agents that are a score-switched stack of the base checkpoint's column and a single-column model
+STACKED_AGENTS = {"memento_score": "memento", "fresh_memento_score": "fresh_memento"}
 # the files of a finished stage whose sha256 pipeline.json records (the next stages read them)
 TRAIN_OUTPUTS = ("best.pt", "latest.pt", "metrics.jsonl", "args.json")
 
@@ -101,12 +103,23 @@ class Args:
     """agent-step budget of each base run; it stops earlier at its plateau (--stop-on-plateau)"""
     context_timesteps: int = 100_000_000
     """agent steps of each run of context k >= 2 (Sec. 4.2.1: 100M after the checkpoint)"""
+    context_budget_multiple: float = 0.0
+    """the agent steps of every run of context k >= 2 as this multiple of the base checkpoint's agent steps (the
+    thesis: 100M after checkpoints at 35.7M-162.4M, i.e. 0.6x-2.8x, median 1.7x); 0: --context-timesteps"""
+    require_plateau: bool = False
+    """the plateau premise (Sec. 3.3.1): a base seed whose run did not plateau within --base-timesteps is left out
+    of the checkpoint selection; with none left, the later stages do not run and the pipeline exits 3"""
+    replicates: bool = False
+    """bases as replicates (replicates.py): one pipeline per --base-seeds seed in <out>/base_s<seed>, each with its
+    own checkpoint selection, buffer and compared agents (trained once, with the base's seed), all playing the same
+    whole games; implies --require-plateau; replicates.py <out> reports them with paired statistics"""
     eval_episodes: int = 1000
     """episodes of each stage-2 evaluation = states in its Memento buffer (Sec. 3.3.1: at least 1000)"""
     baselines: bool = False
     """also train the controls in every context k >= 2, from the same checkpoint as the Memento-PNN column: the
-    continued base ("base final"), the single-column Memento agent (Table 4.4) and a new column on the normal game
-    (pnn_normal: the capacity/plasticity control)"""
+    continued base ("base final"), the single-column Memento agent (Table 4.4), a new column on the normal game
+    (pnn_normal: the capacity/plasticity control) and a fresh network without laterals on the same Memento env
+    (fresh_memento: what the laterals buy)"""
     buffer_seed: int = 1
     """evaluator seed of every stage-2 buffer (each game of it has its own stream from (seed, game))"""
     select_episodes: int = 100
@@ -121,6 +134,9 @@ class Args:
     """column_selector.py --seed of the learned selectors (its games use seeds probe_seed + 1000 k)"""
     train_args: str = ""
     """flags appended to every training command (shell syntax), e.g. '--num-envs 8 --wandb-mode disabled'"""
+    context_train_args: str = ""
+    """flags appended after --train-args to the training commands of contexts k >= 2 only, e.g. '--alpha-init 0.1'
+    (the bases' commands, and so their finished runs, stay as they were)"""
     eval_args: str = ""
     """flags appended to every evaluation command (shell syntax), e.g. '--num-envs 16'"""
     probe_args: str = ""
@@ -151,8 +167,8 @@ class Args:
     """a sweep (sweep.py): one pipeline per game in <out>/<game>, with every other flag as given, then report.py over
     <out> writes one combined table; replaces --env-id"""
     games_at_once: int = 0
-    """with --env-ids: the games whose pipelines run at the same time (0: one with --launcher local, whose stages
-    share this machine; all of them with a submitit launcher)"""
+    """with --env-ids (--replicates): the games' (replicates') pipelines that run at the same time (0: one with
+    --launcher local, whose stages share this machine; all of them with a submitit launcher)"""
 
 
 @dataclass(frozen=True)
@@ -167,6 +183,10 @@ class Stage:
 
 class PipelineError(ValueError):
     pass
+
+
+class NoPlateauError(PipelineError):
+    """--require-plateau and no base seed plateaued: the stages after the bases are left out (exit 3)."""
 
 
 # ----- the plan ---------------------------------------------------------------------------------------------------
@@ -206,7 +226,8 @@ def plan_stages(args: Args) -> list[Stage]:
     stages += [Stage(select_name(s), "select", 1, "base", s, (train_name(1, "base", s),)) for s in args.base_seeds]
     selects = tuple(select_name(s) for s in args.base_seeds)
     stages.append(Stage("c1_eval", "eval", 1, "eval", None, selects))
-    agents = ("memento_pnn", "memento", "base_final", "pnn_normal") if args.baselines else ("memento_pnn",)
+    agents = (("memento_pnn", "memento", "base_final", "pnn_normal", "fresh_memento") if args.baselines
+              else ("memento_pnn",))
     for k in range(2, args.contexts + 1):
         parents = selects if k == 2 else chain_stages(args, k - 1)
         for agent in agents:
@@ -223,10 +244,10 @@ def plan_stages(args: Args) -> list[Stage]:
             if args.baselines:
                 for agent in ("base_final", "memento", "pnn_normal"):
                     stages.append(Stage(whole_game_name(agent, s), "whole_game", 2, agent, s, (train_name(2, agent, s),)))
-                stack = f"stack_memento_score_s{s}"
-                stages.append(Stage(stack, "stack", 2, "memento_score", s, (*selects, train_name(2, "memento", s))))
-                stages.append(Stage(whole_game_name("memento_score", s), "whole_game", 2, "memento_score", s,
-                                    (stack, "c1_eval")))
+                for agent, top in STACKED_AGENTS.items():
+                    stack = f"stack_{agent}_s{s}"
+                    stages.append(Stage(stack, "stack", 2, agent, s, (*selects, train_name(2, top, s))))
+                    stages.append(Stage(whole_game_name(agent, s), "whole_game", 2, agent, s, (stack, "c1_eval")))
             stages.append(Stage(whole_game_name("memento_pnn_score", s), "whole_game", 2, "memento_pnn_score", s,
                                 (pnn, "c1_eval")))
             stages.append(Stage(f"probe_s{s}", "probe", 2, "memento_pnn_learned", s, (pnn, "c1_eval")))
@@ -269,7 +290,7 @@ def check_args(args: Args) -> None:
                         ("--eval-episodes", args.eval_episodes), ("--parallel", args.parallel)):
         if value < 1:
             raise PipelineError(f"{flag} {value}: expected >= 1")
-    for flag in ("train_args", "eval_args", "probe_args"):
+    for flag in ("train_args", "context_train_args", "eval_args", "probe_args"):
         try:
             shlex.split(getattr(args, flag))
         except ValueError as e:
@@ -278,6 +299,9 @@ def check_args(args: Args) -> None:
         if "--seed" in shlex.split(getattr(args, flag)):
             raise PipelineError(f"--{flag.replace('_', '-')} sets --seed: the pipeline sets each evaluation's seed, "
                                 f"expected --buffer-seed, --select-seed, --whole-game-seed or --probe-seed instead")
+    if args.context_budget_multiple < 0:
+        raise PipelineError(f"--context-budget-multiple {args.context_budget_multiple}: expected >= 0 (0: "
+                            f"--context-timesteps)")
     if args.select_episodes < 1 or args.whole_games < 0:
         raise PipelineError(f"--select-episodes {args.select_episodes} / --whole-games {args.whole_games}: expected "
                             f">= 1 / >= 0")
@@ -419,13 +443,24 @@ class Pipeline:
         if context == 1:
             chosen = {n: json.loads((self.out / selection_path(s)).read_text())
                       for n, s in zip(names, self.args.base_seeds)}
+            plateaus = {n: read_train_state(self.out / "runs" / n / "latest.pt")["train_state"].get("plateau_step")
+                        for n in names}
+            left_out = [n for n in names if self.args.require_plateau and plateaus[n] is None]
+            if len(left_out) == len(names):
+                self.record["selections"]["c1"] = {"rule": "no base seed plateaued (--require-plateau)",
+                                                   "plateau_steps": plateaus, "left_out": left_out}
+                raise NoPlateauError(f"no base seed plateaued within --base-timesteps {self.args.base_timesteps:,} "
+                                     f"({', '.join(left_out)}): left out (--require-plateau)")
+            names = tuple(n for n in names if n not in left_out)
             best = max(names, key=lambda n: (chosen[n]["chosen_mean"], -names.index(n)))
             self.record["selections"]["c1"] = {
                 "rule": f"highest mean over {self.args.select_episodes} independent epsilon-greedy games (seed "
                         f"{self.args.select_seed}) of each seed's candidate checkpoints; ties to the earlier seed",
                 "selected": {n: {"checkpoint": c["chosen"], "mean": c["chosen_mean"], "ci95": c["chosen_ci95"],
                                  "n_games": self.args.select_episodes} for n, c in chosen.items()},
-                "chosen": best, "checkpoint": chosen[best]["chosen"]}
+                "plateau_steps": plateaus, "left_out": left_out,
+                "chosen": best, "checkpoint": chosen[best]["chosen"],
+                "checkpoint_agent_steps": read_train_state(self.out / chosen[best]["chosen"])["global_step"]}
             return best
         scores = {n: read_train_state(self.out / "runs" / n / "best.pt")["train_state"]["best_score"] for n in names}
         best = max(names, key=lambda n: (scores[n], -names.index(n)))
@@ -439,6 +474,16 @@ class Pipeline:
         if context == 1 and not self.dry_run:
             return self.record["selections"]["c1"]["checkpoint"]
         return f"runs/{best}/best.pt"
+
+    def context_budget(self) -> str:
+        """--total-timesteps of every run of context k >= 2: --context-timesteps, or --context-budget-multiple x the
+        base checkpoint's agent steps (all compared agents of a context get the same budget)."""
+        if self.args.context_budget_multiple <= 0:
+            return str(self.args.context_timesteps)
+        checkpoint = self.out / self.checkpoint_of(1)
+        if self.dry_run and not checkpoint.is_file():
+            return f"<{self.args.context_budget_multiple:g} x the agent steps of {self.checkpoint_of(1)}>"
+        return str(int(round(self.args.context_budget_multiple * read_train_state(checkpoint)["global_step"])))
 
     def with_threads(self, cmd: list[str], extra: str) -> list[str]:
         # several stages at once share the cores: each gets its share of torch threads unless the user set them
@@ -465,8 +510,8 @@ class Pipeline:
             return self.with_threads(cmd, shlex.join(picked))
         if stage.kind == "stack":
             return [self.python, str(PNN_TOOL), "--stack", self.checkpoint_of(1),
-                    f"runs/{train_name(2, 'memento', stage.seed)}/latest.pt",
-                    "--output", f"whole_games/memento_score_s{stage.seed}.pt"]
+                    f"runs/{train_name(2, STACKED_AGENTS[stage.agent], stage.seed)}/latest.pt",
+                    "--output", f"whole_games/{stage.agent}_s{stage.seed}.pt"]
         if stage.kind == "probe":
             return self.with_threads([self.python, str(PROBE), "--checkpoint",
                                       f"runs/{train_name(2, 'memento_pnn', stage.seed)}/latest.pt",
@@ -479,9 +524,11 @@ class Pipeline:
         cmd = [self.python, str(TRAINER), "--env-id", a.env_id, "--seed", str(stage.seed), "--run-name", stage.name]
         if stage.agent == "base":
             cmd += ["--total-timesteps", str(a.base_timesteps), "--stop-on-plateau"]
+        elif stage.agent == "fresh_memento":  # a fresh network on the same Memento env: no checkpoint, no laterals
+            cmd += ["--memento-buffer", buffer_path(stage.context - 1), "--total-timesteps", self.context_budget()]
         else:
             cmd += ["--init-checkpoint", self.checkpoint_of(stage.context - 1),
-                    "--total-timesteps", str(a.context_timesteps)]
+                    "--total-timesteps", self.context_budget()]
             if stage.agent in ("memento_pnn", "memento"):
                 cmd += ["--memento-buffer", buffer_path(stage.context - 1)]
             if stage.agent == "memento":
@@ -491,7 +538,8 @@ class Pipeline:
         if self.wandb_flags:
             cmd += ["--wandb-group", self.record["wandb_group"] or self.out.name,
                     "--wandb-job-type", f"c{stage.context}_{stage.agent}"]
-        return self.with_threads(cmd, a.train_args)
+        extra = a.train_args if stage.agent == "base" else f"{a.train_args} {a.context_train_args}".strip()
+        return self.with_threads(cmd, extra)
 
     def whole_game_flags(self, stage: Stage) -> list[str]:
         """The checkpoint and column policy of one whole-game agent (final checkpoints: latest.pt)."""
@@ -502,8 +550,8 @@ class Pipeline:
             return ["--checkpoint", f"runs/{train_name(2, agent, s)}/latest.pt"]
         if agent == "pnn_normal":  # its new column, trained on the normal game
             return ["--checkpoint", f"runs/{train_name(2, agent, s)}/latest.pt", "--column", "2"]
-        if agent == "memento_score":
-            return ["--checkpoint", f"whole_games/memento_score_s{s}.pt", "--policy", "score"]
+        if agent in STACKED_AGENTS:
+            return ["--checkpoint", f"whole_games/{agent}_s{s}.pt", "--policy", "score"]
         checkpoint = ["--checkpoint", f"runs/{train_name(2, 'memento_pnn', s)}/latest.pt"]
         if agent == "memento_pnn_score":
             return [*checkpoint, "--policy", "score"]
@@ -527,7 +575,7 @@ class Pipeline:
         if stage.kind == "select":
             return [selection_path(stage.seed)]
         if stage.kind == "stack":
-            return [f"whole_games/memento_score_s{stage.seed}.pt"]
+            return [f"whole_games/{stage.agent}_s{stage.seed}.pt"]
         if stage.kind == "probe":
             return [f"whole_games/probe_s{stage.seed}.pt"]
         if stage.kind == "whole_game":
@@ -599,7 +647,7 @@ class Pipeline:
         (self.out / "logs").mkdir(exist_ok=True)
         (self.out / "buffers").mkdir(exist_ok=True)
         for s in self.stages:  # left "running" by a killed pipeline, or failed last time: try again
-            if self.rec(s.name)["status"] in ("running", "failed"):
+            if self.rec(s.name)["status"] in ("running", "failed", "left_out"):
                 self.rec(s.name)["status"] = "pending"
         self.save()
         print(f"pipeline {self.out}: {len(self.stages)} stages, {self.args.parallel} at a time"
@@ -777,7 +825,7 @@ class Pipeline:
                 actions[s.name] = "resume" if r["attempts"] and r["attempts"][-1]["action"] == "resume" else "start"
                 print(f"==> [{s.name}] job {job['id']} of the last invocation ({found.state()}): waiting for it",
                       flush=True)
-            elif r["status"] in ("running", "failed"):
+            elif r["status"] in ("running", "failed", "left_out"):
                 r["status"] = "pending"
         self.save()
         actions.update(self.check_done_stages())
@@ -858,6 +906,11 @@ class Pipeline:
         r = self.rec(stage.name)
         try:
             action, cmd = self.decide(stage)
+        except NoPlateauError as e:
+            actions[stage.name] = "left_out"
+            print(f"==> [{stage.name}] {e}", flush=True)
+            self.finish_record(stage, "left_out", str(e))
+            return None
         except PipelineError as e:
             actions[stage.name] = "failed"
             print(f"error: {e}", file=sys.stderr, flush=True)
@@ -992,6 +1045,7 @@ class Pipeline:
                      "recorded (had finished)" if action == "recorded" else
                      f"{'resumed' if action == 'resume' else 'ran'}, done" if status == "done" else
                      "failed" if status == "failed" else
+                     "left out (no plateaued base, --require-plateau)" if status == "left_out" else
                      "interrupted" if action else "not started")
             counts.setdefault(label, []).append(s.name)
         print("\nsummary:", flush=True)
@@ -1000,6 +1054,9 @@ class Pipeline:
         for c, sel in self.record["selections"].items():
             k = int(c[1:])
             if k >= self.args.contexts:  # the last context's pick starts nothing (a longer rerun would use it)
+                continue
+            if k == 1 and "selected" not in sel:  # --require-plateau left every base out
+                print(f"  no checkpoint for context 2: {sel['rule']}", flush=True)
                 continue
             if k == 1:
                 pick = sel["selected"][sel["chosen"]]
@@ -1016,6 +1073,10 @@ class Pipeline:
             print(f"failed stages: see {self.out / 'logs'}; rerun the same command (with --out {self.out}) after "
                   f"fixing them", flush=True)
             return 1
+        if any(self.rec(s.name)["status"] == "left_out" for s in self.stages):
+            print(f"no base seed plateaued within --base-timesteps {self.args.base_timesteps:,}: the stages after "
+                  f"the bases were left out (--require-plateau; exit 3)", flush=True)
+            return 3
         if self.whole_game_stages():
             path = self.write_whole_games()
             print(f"  whole games: {path}", flush=True)
@@ -1061,6 +1122,7 @@ def check_stage_flags(args: Args) -> None:
     import ppo_pnn_memento
 
     checks = (("--train-args", args.train_args, "ppo_pnn_memento", ppo_pnn_memento.parse_args),
+              ("--context-train-args", args.context_train_args, "ppo_pnn_memento", ppo_pnn_memento.parse_args),
               ("--eval-args", args.eval_args, "evaluate_memento_buffer", evaluate_memento_buffer.parse_args),
               ("--probe-args", args.probe_args, "column_selector",
                lambda a: tyro.cli(column_selector.Args, args=["--checkpoint", "x.pt", "--output", "x.pt", *a])))
@@ -1091,10 +1153,13 @@ def main(argv: list[str] | None = None) -> int:
             raise PipelineError(f"--env-id {args.env_id} with --env-ids: expected one of them (--env-ids runs one "
                                 f"pipeline per game it names)")
         check_args(args)
-        if args.env_ids:  # several games: one pipeline each, side by side
+        if args.env_ids and args.replicates:
+            raise PipelineError("--replicates with --env-ids: expected one game per replicate sweep (run one "
+                                "--replicates command per game)")
+        if args.env_ids or args.replicates:  # several games, or bases as replicates: one pipeline each
             import sweep
 
-            return sweep.run_sweep(args)
+            return sweep.run_sweep(args) if args.env_ids else sweep.run_replicates(args)
         check_stage_flags(args)
         out = Path(args.out or default_out(args.env_id))
         pipeline = Pipeline(args, out, load_record(out, args.env_id), args.dry_run)

@@ -1,7 +1,8 @@
 """PPO trainer for the base, Memento and Memento-PNN agents (thesis Sec. 3.3, 4.1.4), in the style of CleanRL.
 
-One script, five modes, chosen by flags:
+One script, six modes, chosen by flags:
     base agent      python ppo_pnn_memento.py --env-id BreakoutNoFrameskip-v4
+    fresh Memento   python ppo_pnn_memento.py --memento-buffer b1.npz      (a new network, no laterals: the control)
     continued base  python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt
     Memento-PNN     python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --memento-buffer b1.npz
     Memento agent   python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --memento-buffer b1.npz --no-add-column
@@ -382,8 +383,8 @@ MODES_WITH_A_NEW_COLUMN = ("memento_pnn", "pnn_normal")
 
 def stage_mode(init_checkpoint: str | None, memento_buffer: str | None, add_column: bool | None) -> str:
     """The mode the stage flags choose; --add-column unset adds a column with a Memento buffer and not without."""
-    if not init_checkpoint:
-        return "base"
+    if not init_checkpoint:  # a fresh network: on the normal game, or on the Memento env (the no-laterals control)
+        return "fresh_memento" if memento_buffer else "base"
     adds_a_column = bool(memento_buffer) if add_column is None else add_column
     if memento_buffer:
         return "memento_pnn" if adds_a_column else "memento"
@@ -396,7 +397,8 @@ def mode_of_checkpoint(ckpt: dict) -> str:
     if ckpt.get("mode"):
         return ckpt["mode"]
     a = ckpt.get("args", {})
-    return ("base" if not a.get("init_checkpoint") else "continued_base" if not a.get("memento_buffer")
+    return (("fresh_memento" if a.get("memento_buffer") else "base") if not a.get("init_checkpoint")
+            else "continued_base" if not a.get("memento_buffer")
             else "memento_pnn" if a.get("add_column", True) else "memento")
 
 
@@ -680,7 +682,7 @@ def check_split(args: Args, ranks: Ranks) -> None:
 class Stage:
     """What the flags (or the resumed run) ask for, checked against each other before anything is built."""
     args: Args  # with a resume's saved flags and --add-column resolved
-    mode: str  # base, continued_base, memento_pnn, memento or pnn_normal
+    mode: str  # base, continued_base, memento_pnn, memento, pnn_normal or fresh_memento
     env_id: str
     resume_ckpt: dict | None  # --resume's latest.pt
     parent: dict | None  # --init-checkpoint's checkpoint (a new stage; a resume was checked when its run started)
@@ -719,9 +721,14 @@ def stage_inputs(args: Args, ranks: Ranks) -> Stage:
     buffer_sha256 = foreign_buffer = None
     parent_sha256 = sha256_file(args.init_checkpoint) if parent is not None else None
     if args.memento_buffer:
-        if source_env is None:
-            raise SystemExit("error: --memento-buffer needs --init-checkpoint (the column whose buffer it is)")
+        # a fresh network on the Memento env (no --init-checkpoint) takes the game from the buffer itself
         buffer = MementoBuffer.load(args.memento_buffer, expect_env_info=source_env)  # one-line BufferError if not
+        if source_env is None:
+            source_env = {k: buffer.metadata.get(k) for k in ("env_id", "num_actions", "preprocessing")}
+            if args.env_id and args.env_id != source_env.get("env_id"):
+                raise SystemExit(f"error: --memento-buffer {args.memento_buffer}: field 'metadata.env_id' is "
+                                 f"{source_env.get('env_id')}, expected {args.env_id} (--env-id)")
+            env_id = source_env.get("env_id") or env_id
         buffer_sha256 = sha256_file(args.memento_buffer)
         if parent is not None:  # a new stage (a resume was checked when its run started)
             reason = foreign_buffer_reason(buffer.metadata.get("provenance") or {}, parent, parent_sha256)
@@ -737,7 +744,7 @@ def stage_inputs(args: Args, ranks: Ranks) -> Stage:
     else:
         mode = stage_mode(args.init_checkpoint, args.memento_buffer, args.add_column)
     # args.json and the checkpoints hold what --add-column resolved to (None: a base run, no column to add)
-    args = replace(args, add_column=None if mode == "base" else mode in MODES_WITH_A_NEW_COLUMN)
+    args = replace(args, add_column=None if mode in ("base", "fresh_memento") else mode in MODES_WITH_A_NEW_COLUMN)
     # a fresh Adam and beta = --kl-coeff, or the parent's when its last column keeps training (issue 20.4)
     optimizer_start = ("new" if resume_ckpt is not None or mode not in ("continued_base", "memento")
                        else "reset" if args.reset_optimizer else "continued")

@@ -52,13 +52,13 @@ import stats
 # Table 4.4's compared agents, in its column order (pnn_normal: a new column on the normal game, issue 20.3)
 AGENTS = ("base_final", "pnn_normal", "memento", "memento_pnn")
 AGENT_OF_MODE = {"base": "base", "continued_base": "base_final", "memento": "memento", "memento_pnn": "memento_pnn",
-                 "pnn_normal": "pnn_normal"}
+                 "pnn_normal": "pnn_normal", "fresh_memento": "fresh_memento"}
 MODE_OF_AGENT = {a: m for m, a in AGENT_OF_MODE.items()}
-MEMENTO_AGENTS = ("memento", "memento_pnn")  # trained from Memento start states: their gain differs from the score
+MEMENTO_AGENTS = ("memento", "memento_pnn", "fresh_memento")  # trained from Memento start states: their gain differs from the score
 LABEL = {"base": "Base", "base_final": "Base final", "pnn_normal": "PNN-normal", "memento": "Memento",
-         "memento_pnn": "Memento-PNN"}
+         "memento_pnn": "Memento-PNN", "fresh_memento": "Fresh on Memento"}
 COLOR = {"base": "tab:blue", "base_final": "tab:green", "pnn_normal": "tab:purple", "memento": "goldenrod",
-         "memento_pnn": "tab:red"}
+         "memento_pnn": "tab:red", "fresh_memento": "tab:gray"}
 MANIFEST = "report_manifest.json"
 
 # whole_games.json (written by pipeline.py): the agents, in table order, and what each is (one legend line); each
@@ -71,9 +71,11 @@ WHOLE_GAME_AGENTS = {
     "pnn_normal": "a new PNN column (laterals to the base) trained on the normal game for the same budget",
     "memento_pnn_score": "Memento-PNN, column k+1 once the game score reaches context k's boundary (score selector)",
     "memento_pnn_learned": "Memento-PNN, the column picked by the learned probe on the columns' features",
+    "fresh_memento_score": "the score selector over the base checkpoint's column and a fresh network (no laterals) "
+                           "trained on the same Memento env for the same budget: what the laterals buy",
 }
 IMPROVEMENT_PAIRS = (("memento_pnn_score", "base_final"), ("memento_pnn_score", "memento_score"),
-                     ("memento_pnn_score", "pnn_normal"))
+                     ("memento_pnn_score", "pnn_normal"), ("memento_pnn_score", "fresh_memento_score"))
 
 
 @dataclass
@@ -216,7 +218,7 @@ def mode_from_args(args: dict, hint: str | None) -> str:
     add = args.get("add_column")
     add = True if add in (True, "yes", "true", "add") else False if add in (False, "no", "false") else None
     if not args.get("init_checkpoint"):
-        return "base"
+        return "fresh_memento" if args.get("memento_buffer") else "base"
     if args.get("memento_buffer"):
         return "memento" if add is False else "memento_pnn"
     return "pnn_normal" if add is True else "continued_base"  # an explicit --add-column without a buffer
@@ -833,7 +835,8 @@ def whole_game_headline(data: dict, resamples: int, seed: int) -> dict:
         seed_means = {s: float(np.mean(v)) for s, v in sorted(a["seeds"].items(), key=lambda kv: int(kv[0]))}
         entry = {"n_seeds": len(r), "n_games": int(sum(x.size for x in r))}
         for stat_name, statistic in (("mean", stats.mean), ("iqm", stats.iqm)):
-            e = stats.estimate([r], statistic, resamples, seed)
+            # every seed played the same games (one whole-game seed, games keyed by index): resampled together
+            e = stats.estimate([r], statistic, resamples, seed, shared_games=len({x.size for x in r}) == 1)
             entry[stat_name] = {"value": e.value, "ci95": [e.ci_low, e.ci_high]}
         entry["std_over_seed_means"] = stats.std_ddof1(list(seed_means.values()))
         entry["seed_means"] = seed_means
@@ -852,7 +855,8 @@ def whole_game_headline(data: dict, resamples: int, seed: int) -> dict:
     improvements = {}
     for x, y in IMPROVEMENT_PAIRS:
         if x in runs and y in runs:
-            e = stats.probability_of_improvement(runs[x], runs[y], resamples, seed)
+            shared = len({v.size for v in [*runs[x], *runs[y]]}) == 1  # the same games for both agents
+            e = stats.probability_of_improvement(runs[x], runs[y], resamples, seed, shared_games=shared)
             improvements[f"{x}_over_{y}"] = {"x": x, "y": y, "value": e.value, "ci95": [e.ci_low, e.ci_high],
                                              "n_seeds_x": len(runs[x]), "n_games_x": agents[x]["n_games"],
                                              "n_seeds_y": len(runs[y]), "n_games_y": agents[y]["n_games"]}
@@ -871,11 +875,13 @@ def fmt_ci(entry: dict) -> str:
 def whole_games_md(items: list[tuple[str, Path, dict]], resamples: int, seed: int) -> str:
     legend = "; ".join(f"**{name}**: {what}" for name, what in WHOLE_GAME_AGENTS.items())
     md = ["# Whole games from the real start\n", f"Agents: {legend}.\n",
-          f"Per-game scores of every agent and seed; 95% CIs: stratified bootstrap (seeds with replacement, then "
-          f"games within each drawn seed; percentiles), {resamples:,} resamples, bootstrap seed {seed}. IQM = "
-          f"the interquartile (25% trimmed) mean of the games. P(X > Y) = the probability that a random game of X "
-          f"scores more than a random game of Y (ties count 1/2). With 3 seeds these CIs are too narrow when the "
-          f"seeds differ (stats.py: coverage 0.71 measured), so read them as a lower bound of the uncertainty.\n"]
+          f"Per-game scores of every agent and seed; every seed and agent plays the same games (one whole-game "
+          f"seed, game j from the same start and stream), so the 95% CIs resample seeds and game indices together "
+          f"(one set of game indices for all seeds and, in P(X > Y), both agents; percentiles), {resamples:,} "
+          f"resamples, bootstrap seed {seed}. The seeds here are training seeds from one base checkpoint: base "
+          f"training and buffer variance are in none of these CIs (replicates.py reports bases as replicates). "
+          f"IQM = the interquartile (25% trimmed) mean of the games. P(X > Y) = the probability that a random game "
+          f"of X scores more than a random game of Y (ties count 1/2), per game, not rliable's per run.\n"]
     for label, path, h in items:
         commit = h.get("commit")
         state = "" if h.get("dirty") is None else (" (dirty tree)" if h["dirty"] else " (clean tree)")

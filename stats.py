@@ -1,30 +1,29 @@
-"""stats.py — the statistics every table of report.py uses: mean, IQM, std over seeds, stratified bootstrap CIs,
-probability of improvement.
+"""stats.py — the statistics every table of report.py and replicates.py uses: mean, IQM, bootstrap CIs over runs
+and games, paired differences, a t-interval over replicates, and two probabilities of improvement.
 
 The definitions are rliable's (Agarwal et al. 2021, "Deep RL at the edge of the statistical precipice"), written out
 here with numpy because rliable 1.2.0 cannot be used in this environment: its dependency arch 7.2 fails to
 import with pandas 3.1, which minatar pulls in.
 
-Scores come as `runs_by_task`: a list over tasks (games) of a list over runs (seeds) of 1-D arrays of per-game scores
-(one score per run is an array of length 1). Every statistic is computed on the pooled scores of all runs and tasks.
+Scores come as `runs_by_task`: a list over tasks (games) of a list over runs (seeds, replicates) of 1-D arrays of
+per-game scores (one score per run is an array of length 1). Every statistic is computed on the pooled scores.
   - IQM: the interquartile mean, the 25% trimmed mean (= scipy.stats.trim_mean(x, 0.25), rliable's `aggregate_iqm`).
-  - 95% CIs: a stratified percentile bootstrap. Each resample draws, within each task independently (stratified),
-    as many runs as the task has, with replacement (rliable's StratifiedBootstrap over runs), and within each drawn
-    run as many of its games as it has, with replacement (the second level: rliable's scores are one number per
-    run, ours are whole games); the CI is the (2.5, 97.5) percentiles of the statistic over the resamples. The
-    bootstrap seed and the number of resamples are arguments (default 2,000), so a table is reproducible.
+  - 95% CIs: a stratified percentile bootstrap. Each resample draws, within each task, as many runs as the task
+    has, with replacement (rliable's StratifiedBootstrap over runs), and as many games as a run has, with
+    replacement (the second level: rliable's scores are one number per run, ours are whole games).
+    `shared_games=True` is for whole-game tests, where game j of every run starts from the same state and random
+    stream (one whole-game seed, games keyed by index): the resample draws one set of game indices for all runs
+    (and, in paired_difference / probability_of_improvement, for both agents), so that runs which replay the same
+    games add no false precision: 5 runs identical game by game get the CI of one. Without it each run's games
+    are drawn independently (right for games that do not repeat across runs, e.g. training episodes).
+  - paired_difference: mean(X - Y) game by game on the same replicates and game indices, with the shared bootstrap.
+  - t_interval: mean of the replicate means +- t_{n-1} sd / sqrt(n): what 10 or fewer replicates support.
+  - probability_of_improvement: P(X > Y) over the pooled per-game scores (Mann-Whitney U / (n_X n_Y), ties 1/2);
+    run_probability_of_improvement: rliable's, over runs: P(mean of a run of X > mean of a run of Y).
   - std over seeds: ddof 1; None (shown as "—") for n = 1.
-  - probability of improvement P(X > Y): the Mann-Whitney U statistic / (n_X n_Y) = the probability that a random
-    score of X beats a random score of Y, ties counting 1/2; here over the pooled per-game scores of the two agents
-    (rliable: over runs, averaged over tasks). Its CI resamples X and Y independently, each as above (whole games
-    of two agents played with one evaluator seed share their start states: treating them as independent makes
-    the CI wider, not narrower).
 
-What the CIs are worth (measured, 95% CIs of the mean, 300 repeats): 10 seeds whose means spread with sd 1, 20
-games each of sd 1: coverage 0.92; 10 seeds without a seed effect: 0.98 (the two levels count the games' noise
-twice); 1 seed of 100 skewed games: 0.95. With 3 seeds the percentile bootstrap is too narrow: 0.71 when the
-seeds' means spread with sd 1 (200 games of sd 1 each), 0.85 with sd 0.1. Read a 3-seed CI as a lower bound of
-the uncertainty. scipy is not imported: its import alone costs seconds in every report.
+Coverage of the 95% CI of the mean, measured by `python stats.py` (2026-12-20, 400 repeats each; synthetic runs
+that share their games: score[r, g] = run effect r + game effect g + noise):
 """
 
 from __future__ import annotations
@@ -78,22 +77,34 @@ def _check(runs_by_task: Sequence[Runs], what: str) -> list[list[np.ndarray]]:
     return tasks
 
 
-def resample(runs_by_task: Sequence[Runs], num_resamples: int, rng: np.random.Generator) -> np.ndarray | list:
+def resample(runs_by_task: Sequence[Runs], num_resamples: int, rng: np.random.Generator,
+             shared_games: bool = False) -> np.ndarray | list:
     """Bootstrap resamples of the pooled scores: runs within each task, then games within each drawn run.
 
+    shared_games: every run of a task played the same games (game j of each run = one start state and stream), so
+    one set of game indices is drawn per resample and task for all its runs; drawn first, so two calls with equal
+    shapes and equally seeded generators draw the same games (and runs): a paired resample of two agents.
     A (num_resamples, n_games) array when every run of a task has the same number of games (the usual case),
     else a list of num_resamples 1-D arrays (their lengths vary with the drawn runs)."""
     tasks = _check(runs_by_task, "resample")
     parts, ragged = [], False
     for runs in tasks:
         lengths = np.array([r.size for r in runs])
-        picked = rng.integers(0, len(runs), size=(num_resamples, len(runs)))  # runs with replacement
+        if shared_games and not (lengths == lengths[0]).all():
+            raise ValueError(f"resample: shared_games needs every run of a task to play the same games, got "
+                             f"{sorted(set(lengths.tolist()))} games per run")
         if (lengths == lengths[0]).all():
             scores = np.stack(runs)  # (runs, games)
-            games = rng.integers(0, lengths[0], size=(num_resamples, len(runs), lengths[0]))
+            if shared_games:
+                games = rng.integers(0, lengths[0], size=(num_resamples, 1, lengths[0]))
+                picked = rng.integers(0, len(runs), size=(num_resamples, len(runs)))
+            else:
+                picked = rng.integers(0, len(runs), size=(num_resamples, len(runs)))  # runs with replacement
+                games = rng.integers(0, lengths[0], size=(num_resamples, len(runs), lengths[0]))
             parts.append(scores[picked[..., None], games].reshape(num_resamples, -1))
         else:
             ragged = True
+            picked = rng.integers(0, len(runs), size=(num_resamples, len(runs)))
             parts.append([np.concatenate([runs[k][rng.integers(0, lengths[k], lengths[k])] for k in row])
                           for row in picked])
     if not ragged:
@@ -115,13 +126,13 @@ def _percentiles(values: np.ndarray, confidence: float) -> tuple[float, float]:
 
 
 def estimate(runs_by_task: Sequence[Runs], statistic: Statistic = mean, num_resamples: int = NUM_RESAMPLES,
-             seed: int = BOOTSTRAP_SEED, confidence: float = CONFIDENCE) -> Estimate:
+             seed: int = BOOTSTRAP_SEED, confidence: float = CONFIDENCE, shared_games: bool = False) -> Estimate:
     """The statistic of the pooled scores with its stratified bootstrap CI (see the module docstring)."""
     tasks = _check(runs_by_task, "estimate")
     if num_resamples < 1:
         raise ValueError(f"num_resamples {num_resamples}: expected >= 1")
     pooled = np.concatenate([r for runs in tasks for r in runs])
-    boot = _apply(statistic, resample(tasks, num_resamples, np.random.default_rng(seed)))
+    boot = _apply(statistic, resample(tasks, num_resamples, np.random.default_rng(seed), shared_games))
     low, high = _percentiles(boot, confidence)
     return Estimate(float(statistic(pooled, axis=-1)), low, high, sum(map(len, tasks)), int(pooled.size))
 
@@ -146,17 +157,103 @@ def _prob_greater_rows(x: np.ndarray, y: np.ndarray, values: np.ndarray) -> np.n
 
 
 def probability_of_improvement(x_runs: Runs, y_runs: Runs, num_resamples: int = NUM_RESAMPLES,
-                               seed: int = BOOTSTRAP_SEED, confidence: float = CONFIDENCE) -> Estimate:
-    """P(X > Y) over the pooled per-game scores of agents X and Y (one task), with a bootstrap CI that resamples
-    X's and Y's seeds and games independently. n_runs / n_games are X's (the caller has Y's)."""
+                               seed: int = BOOTSTRAP_SEED, confidence: float = CONFIDENCE,
+                               shared_games: bool = False) -> Estimate:
+    """P(X > Y) over the pooled per-game scores of agents X and Y (one task), with a bootstrap CI. Without
+    shared_games X's and Y's runs and games are resampled independently; with it both draw the same game indices
+    (and the same run indices when they have as many runs: runs paired by replicate). n_runs / n_games are X's."""
     x_tasks = _check([x_runs], "probability_of_improvement X")
     y_tasks = _check([y_runs], "probability_of_improvement Y")
     x, y = np.concatenate(x_tasks[0]), np.concatenate(y_tasks[0])
-    rng = np.random.default_rng(seed)
-    bx, by = resample(x_tasks, num_resamples, rng), resample(y_tasks, num_resamples, rng)
+    if shared_games:  # equally seeded generators: the same indices for both agents
+        bx = resample(x_tasks, num_resamples, np.random.default_rng(seed), True)
+        by = resample(y_tasks, num_resamples, np.random.default_rng(seed), True)
+    else:
+        rng = np.random.default_rng(seed)
+        bx, by = resample(x_tasks, num_resamples, rng), resample(y_tasks, num_resamples, rng)
     if isinstance(bx, np.ndarray) and isinstance(by, np.ndarray):
         boot = _prob_greater_rows(bx, by, np.unique(np.concatenate([x, y])))
     else:
         boot = np.array([float(prob_greater(a, b)) for a, b in zip(bx, by)])
     low, high = _percentiles(boot, confidence)
     return Estimate(float(prob_greater(x, y)), low, high, len(x_tasks[0]), int(x.size))
+
+
+def _as_matrix(runs: Runs | np.ndarray, what: str) -> np.ndarray:
+    """(replicates, games) scores of one agent whose replicates all played the same games."""
+    rows = _check([runs], what)[0]
+    if len({r.size for r in rows}) != 1:
+        raise ValueError(f"{what}: expected every replicate to play the same games, got "
+                         f"{sorted({r.size for r in rows})} games per replicate")
+    return np.stack(rows)
+
+
+def paired_difference(x_runs: Runs | np.ndarray, y_runs: Runs | np.ndarray, statistic: Statistic = mean,
+                      num_resamples: int = NUM_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+                      confidence: float = CONFIDENCE) -> Estimate:
+    """statistic(X - Y) over the per-game differences of two agents that played the same games on the same
+    replicates (row r = replicate r, column g = game g for both), with the shared bootstrap (replicates and game
+    indices drawn together): what a paired comparison of two agents supports."""
+    x, y = _as_matrix(x_runs, "paired_difference X"), _as_matrix(y_runs, "paired_difference Y")
+    if x.shape != y.shape:
+        raise ValueError(f"paired_difference: X has {x.shape[0]} replicates x {x.shape[1]} games, Y "
+                         f"{y.shape[0]} x {y.shape[1]}: expected the same replicates and games")
+    return estimate([list(x - y)], statistic, num_resamples, seed, confidence, shared_games=True)
+
+
+def t_interval(values, confidence: float = CONFIDENCE) -> tuple[float, float, float] | None:
+    """(mean, low, high): Student's t-interval of the mean of independent values (e.g. replicate means, or their
+    paired differences); None for fewer than 2 values."""
+    values = np.asarray(values, float).reshape(-1)
+    if values.size < 2:
+        return None
+    from scipy.stats import t  # imported here: scipy's import alone costs seconds
+
+    half = float(t.ppf(0.5 + confidence / 2, values.size - 1)) * float(np.std(values, ddof=1)) / np.sqrt(values.size)
+    m = float(np.mean(values))
+    return m, m - half, m + half
+
+
+def run_probability_of_improvement(x_means, y_means, num_resamples: int = NUM_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+                                   confidence: float = CONFIDENCE) -> Estimate:
+    """rliable's probability of improvement for one task: P(a run of X scores above a run of Y), over the runs'
+    mean scores (ties 1/2), with a bootstrap CI over X's and Y's runs drawn independently (rliable's
+    StratifiedBootstrap). n_runs and n_games are X's runs."""
+    x, y = np.asarray(x_means, float).reshape(-1), np.asarray(y_means, float).reshape(-1)
+    _check([[x], [y]], "run_probability_of_improvement")
+    rng = np.random.default_rng(seed)
+    bx = x[rng.integers(0, x.size, size=(num_resamples, x.size))]
+    by = y[rng.integers(0, y.size, size=(num_resamples, y.size))]
+    boot = _prob_greater_rows(bx, by, np.unique(np.concatenate([x, y])))
+    low, high = _percentiles(boot, confidence)
+    return Estimate(prob_greater(x, y), low, high, int(x.size), int(x.size))
+
+
+def synthetic_coverage(repeats: int = 400, resamples: int = 400) -> list[dict]:
+    """Monte Carlo coverage of the 95% CI of the mean (true mean 0) on runs that share their games:
+    score[r, g] = run_sd * N(0,1)_r + game_sd * N(0,1)_g + noise_sd * N(0,1)_rg, 200 games."""
+    settings = [(5, 0.0, 1.0, 0.0), (5, 0.05, 1.0, 0.2), (5, 0.5, 1.0, 0.3), (3, 0.5, 1.0, 0.3), (10, 0.5, 1.0, 0.3),
+                (5, 1.0, 0.2, 1.0)]
+    rows = []
+    for n_runs, run_sd, game_sd, noise_sd in settings:
+        hits = {"shared": 0, "independent": 0, "t": 0}
+        for i in range(repeats):
+            rng = np.random.default_rng([n_runs, i])
+            scores = (run_sd * rng.normal(size=(n_runs, 1)) + game_sd * rng.normal(size=(1, 200))
+                      + noise_sd * rng.normal(size=(n_runs, 200)))
+            for name, shared in (("shared", True), ("independent", False)):
+                e = estimate([list(scores)], mean, resamples, seed=i, shared_games=shared)
+                hits[name] += e.ci_low <= 0.0 <= e.ci_high
+            t = t_interval(scores.mean(1))
+            hits["t"] += t[1] <= 0.0 <= t[2]
+        rows.append({"runs": n_runs, "run_sd": run_sd, "game_sd": game_sd, "noise_sd": noise_sd,
+                     **{k: v / repeats for k, v in hits.items()}})
+    return rows
+
+
+if __name__ == "__main__":
+    print("coverage of the 95% CI of the mean, runs sharing 200 games (score = run + game + noise effects)")
+    print(f"{'runs':>4s} {'run sd':>6s} {'game sd':>7s} {'noise sd':>8s} {'shared':>7s} {'indep.':>7s} {'t (runs)':>8s}")
+    for row in synthetic_coverage():
+        print(f"{row['runs']:4d} {row['run_sd']:6.1f} {row['game_sd']:7.1f} {row['noise_sd']:8.1f} "
+              f"{row['shared']:7.3f} {row['independent']:7.3f} {row['t']:8.3f}")

@@ -1,11 +1,13 @@
-"""sweep.py — several games' pipelines as one command (pipeline.py --env-ids A B C): one pipeline.py per game in
-<out>/<game>, with every other flag as given, side by side; then report.py over <out> writes one combined table.
+"""sweep.py — several pipelines as one command, side by side: one per game (pipeline.py --env-ids A B C, in
+<out>/<game>, then report.py over <out> writes one combined table), or one per base seed (pipeline.py --replicates
+--base-seeds 1 2 3 4 5, in <out>/base_s<seed>: bases as replicates, then replicates.py <out> reports them).
 
     python pipeline.py --env-ids AsterixNoFrameskip-v4 PhoenixNoFrameskip-v4 --contexts 3 --base-seeds 1 2 3 \
         --seeds 1 2 3 --baselines --launcher slurm --parallel 64 --out runs/thesis
     python sweep.py --env-ids ...   # the same: pipeline.py's flags
 
-<out>/sweep.json records each game: its folder, its pipeline's command and how it ended. Rerunning the same command
+<out>/sweep.json (replicates_sweep.json) records each game (replicate): its folder, its pipeline's command and how it ended
+(a replicate whose base did not plateau: "left_out"). Rerunning the same command
 continues every game (each pipeline continues on its own). A second sweep into the same --out adds its games (the
 games of another --contexts, say), and `report.py <out>` reports all of them. Ctrl-C forwards one SIGINT to each
 game's pipeline, which stops its stages, and exits 130.
@@ -26,7 +28,8 @@ from pathlib import Path
 import pipeline
 
 FORMAT_VERSION = 1
-SWEEP_ONLY = ("env_ids", "games_at_once", "out", "env_id")  # set per game, never passed through
+SWEEP_ONLY = ("env_ids", "games_at_once", "out", "env_id", "replicates")  # set per game, never passed through
+LEFT_OUT = 3  # pipeline.py's exit code when --require-plateau left every stage after the bases out
 
 
 def game_folder(env_id: str) -> str:
@@ -60,6 +63,19 @@ def game_argv(args: pipeline.Args, env_id: str, out: Path) -> list[str]:
             *cli_flags(game, pipeline.Args())]
 
 
+def replicate_folder(seed: int) -> str:
+    return f"base_s{seed}"
+
+
+def replicate_argv(args: pipeline.Args, seed: int, out: Path) -> list[str]:
+    """pipeline.py's command line of one replicate: one base seed, its compared agents trained once with its seed,
+    the plateau premise required."""
+    one = dataclasses.replace(args, **{k: getattr(pipeline.Args(), k) for k in SWEEP_ONLY}, base_seeds=(seed,),
+                              seeds=(seed,), require_plateau=True)
+    return [sys.executable, str(pipeline.ROOT / "pipeline.py"), "--env-id", args.env_id, "--out", str(out),
+            *cli_flags(one, pipeline.Args())]
+
+
 def read_sweep(path: Path) -> dict:
     if not path.is_file():
         return {"format_version": FORMAT_VERSION, "created_at": pipeline.now(), "games": {}}
@@ -74,6 +90,7 @@ def read_sweep(path: Path) -> dict:
 
 
 def run_sweep(args: pipeline.Args) -> int:
+    """One pipeline per game of --env-ids."""
     out = Path(args.out or f"runs/sweep__{int(time.time())}")
     if out.exists() and not out.is_dir():
         raise pipeline.PipelineError(f"--out {out}: is a file, expected a folder")
@@ -86,18 +103,38 @@ def run_sweep(args: pipeline.Args) -> int:
         pipeline.check_stage_flags(game)
         pipeline.load_record(folder, g)
     commands = {g: game_argv(args, g, folder) for g, folder in folders.items()}
+    return run_pipelines(args, out, folders, commands, "sweep.json", pipeline.REPORT)
+
+
+def run_replicates(args: pipeline.Args) -> int:
+    """One pipeline per base seed of --base-seeds (--replicates): bases as replicates."""
+    out = Path(args.out or f"runs/{args.env_id.replace('/', '_')}__replicates__{int(time.time())}")
+    if out.exists() and not out.is_dir():
+        raise pipeline.PipelineError(f"--out {out}: is a file, expected a folder")
+    folders = {str(b): out / replicate_folder(b) for b in args.base_seeds}
+    pipeline.check_stage_flags(args)
+    for folder in folders.values():
+        pipeline.load_record(folder, args.env_id)
+    commands = {str(b): replicate_argv(args, b, folders[str(b)]) for b in args.base_seeds}
+    return run_pipelines(args, out, folders, commands, "replicates_sweep.json", pipeline.ROOT / "replicates.py")
+
+
+def run_pipelines(args: pipeline.Args, out: Path, folders: dict[str, Path], commands: dict[str, list[str]],
+                  record_name: str, report_script: Path) -> int:
+    """Run the pipelines side by side (--games-at-once), record each in <out>/<record_name>, then the report."""
     if args.dry_run:
         codes = [subprocess.run(cmd).returncode for cmd in commands.values()]
         return max(codes)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / "sweep.json"
+    path = out / record_name
     record = read_sweep(path)
     for g, folder in folders.items():
         record["games"].setdefault(g, {}).update({"out": folder.name, "argv": commands[g], "status": "pending"})
     save = lambda: pipeline.write_json_atomic(path, record | {"updated_at": pipeline.now()})  # noqa: E731
     save()
     at_once = args.games_at_once or (1 if args.launcher == "local" else len(folders))
-    print(f"sweep {out}: {len(folders)} games, {at_once} at a time", flush=True)
+    what = "games" if record_name == "sweep.json" else "replicates (base seeds)"
+    print(f"sweep {out}: {len(folders)} {what}, {at_once} at a time", flush=True)
     pending, running, interrupts = list(folders), {}, []
 
     def on_signal(signum, frame):
@@ -136,7 +173,8 @@ def run_sweep(args: pipeline.Args) -> int:
                 reader.join()
                 del running[g]
                 rc = proc.returncode
-                status = "done" if rc == 0 else "interrupted" if rc == 130 else "failed"
+                status = ("done" if rc == 0 else "interrupted" if rc == 130 else "left_out" if rc == LEFT_OUT
+                          else "failed")
                 record["games"][g].update({"status": status, "returncode": rc, "finished_at": pipeline.now()})
                 save()
                 print(f"==> [{folders[g].name}] {status} (exit {rc}): {folders[g] / 'pipeline.json'}", flush=True)
@@ -157,12 +195,12 @@ def run_sweep(args: pipeline.Args) -> int:
     if interrupts:
         print(f"interrupted: rerun the same command (with --out {out}) to continue", flush=True)
         return 130
-    if any(s != "done" for s in statuses.values()):
+    if any(s not in ("done", "left_out") for s in statuses.values()):
         print(f"failed games: see their pipeline.json and logs/; rerun the same command (with --out {out})",
               flush=True)
         return 1
     if args.report:
-        result = subprocess.run([sys.executable, str(pipeline.REPORT), str(out)])
+        result = subprocess.run([sys.executable, str(report_script), str(out)])
         if result.returncode != 0:
             print("warning: report.py failed", file=sys.stderr, flush=True)
     return 0

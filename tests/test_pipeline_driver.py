@@ -87,8 +87,8 @@ def test_sigint_stops_the_pipeline_and_a_rerun_resumes_without_repeating_stages(
 
     assert r["second"].returncode == 0, r["second"].stdout[-3000:] + r["second"].stderr[-2000:]
     second = r["after_second"]["stages"]
-    # 2 base seeds and their selections, c1_eval, 2 x (4 agents + eval), whole games: base checkpoint + 8 stages
-    assert len(second) == 2 + 2 + 1 + 2 * (4 + 1) + 1 + 8 and all(s["status"] == "done" for s in second.values())
+    # 2 base seeds and their selections, c1_eval, 2 x (5 agents + eval), whole games: base checkpoint + 10 stages
+    assert len(second) == 2 + 2 + 1 + 2 * (5 + 1) + 1 + 10 and all(s["status"] == "done" for s in second.values())
     for name, s in second.items():
         if name in interrupted:
             # a run stopped after its first update resumes; one stopped before it had any checkpoint restarts
@@ -121,9 +121,14 @@ def test_every_checkpoint_and_buffer_lineage_agrees_with_pipeline_json(interrupt
             for file in ("best.pt", "latest.pt"):
                 lineage = load_checkpoint(out / "runs" / name / file)["lineage"]
                 assert lineage["mode"] == {"base": "base", "base_final": "continued_base", "memento": "memento",
-                                           "memento_pnn": "memento_pnn", "pnn_normal": "pnn_normal"}[s["agent"]]
+                                           "memento_pnn": "memento_pnn", "pnn_normal": "pnn_normal",
+                                           "fresh_memento": "fresh_memento"}[s["agent"]]
                 if s["agent"] == "base":
                     assert lineage["parent_checkpoint"] is None
+                    continue
+                if s["agent"] == "fresh_memento":  # no checkpoint: a fresh network on the context's buffer
+                    assert lineage["parent_checkpoint"] is None and "--init-checkpoint" not in flags
+                    assert lineage["memento_buffer_sha256"] == recorded[flags["--memento-buffer"]]
                     continue
                 assert lineage["parent_checkpoint"] == flags["--init-checkpoint"]
                 assert lineage["parent_checkpoint_sha256"] == recorded[flags["--init-checkpoint"]]
@@ -221,8 +226,8 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
     assert result.returncode == 0, result.stderr
     assert not out.exists()  # nothing written
     commands = parse_dry_run(result.stdout)
-    # base seeds, selections, c1_eval, 2 contexts x (4 agents x 2 seeds + eval), whole games: 1 + 2 x 8
-    assert len(commands) == 2 + 2 + 1 + 2 * (4 * 2 + 1) + 1 + 2 * 8
+    # base seeds, selections, c1_eval, 2 contexts x (5 agents x 2 seeds + eval), whole games: 1 + 2 x 10
+    assert len(commands) == 2 + 2 + 1 + 2 * (5 * 2 + 1) + 1 + 2 * 10
     assert {cwd for cwd, _ in commands.values()} == {str(out)}
     assert "assume the first seed" in result.stdout
 
@@ -260,6 +265,9 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
             assert f["--total-timesteps"] == "5000" and f["--stop-on-plateau"] is True and "--init-checkpoint" not in f
             continue
         assert f["--total-timesteps"] == "7000" and "--stop-on-plateau" not in f
+        if agent == "fresh_memento":  # the no-laterals control: the same buffer, no checkpoint
+            assert "--init-checkpoint" not in f and f["--memento-buffer"] == f"buffers/c{k - 1}_buffer.npz"
+            continue
         assert f["--init-checkpoint"] == ("runs/c1_base_s3/best.pt" if k == 2 else "runs/c2_memento_pnn_s1/best.pt")
         assert f.get("--memento-buffer") == (None if agent in ("base_final", "pnn_normal")
                                              else f"buffers/c{k - 1}_buffer.npz")

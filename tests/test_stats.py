@@ -87,3 +87,60 @@ def test_bad_scores_are_a_clear_error():
         stats.estimate([[]])
     with pytest.raises(ValueError, match="finite"):
         stats.estimate([[np.array([1.0, np.nan])]])
+
+
+def test_runs_identical_game_by_game_get_the_ci_of_one_run():
+    # 5 runs that replay the same 200 games (one whole-game seed): no more information than one run, so the
+    # shared-games CI is as wide as one run's; resampling each run's games independently makes it ~sqrt(5) narrower
+    one = np.random.default_rng(1).exponential(3.0, size=200)
+    width = lambda e: e.ci_high - e.ci_low
+    single = stats.estimate([[one]], stats.mean, 2000, seed=2)
+    shared = stats.estimate([[one] * 5], stats.mean, 2000, seed=2, shared_games=True)
+    independent = stats.estimate([[one] * 5], stats.mean, 2000, seed=2)
+    assert shared.value == pytest.approx(single.value)
+    assert 0.9 <= width(shared) / width(single) <= 1.1, (width(shared), width(single))
+    assert width(independent) / width(single) < 0.55
+
+
+def test_shared_games_ci_covers_the_mean_when_games_are_shared():
+    # 5 runs share 200 games whose effects dominate: the shared bootstrap covers the true mean ~95%, the
+    # independent one far less (synthetic_coverage is the fuller table, `python stats.py`)
+    hits = {True: 0, False: 0}
+    for i in range(120):
+        rng = np.random.default_rng([7, i])
+        scores = 0.05 * rng.normal(size=(5, 1)) + rng.normal(size=(1, 200)) + 0.2 * rng.normal(size=(5, 200))
+        for shared in hits:
+            e = stats.estimate([list(scores)], stats.mean, 300, seed=i, shared_games=shared)
+            hits[shared] += e.ci_low <= 0.0 <= e.ci_high
+    assert hits[True] / 120 >= 0.88 and hits[False] / 120 <= 0.75, hits
+
+
+def test_paired_difference_uses_the_same_games_for_both_agents():
+    # Y = X + 1 game by game: every resample pairs the same games, so the difference's CI is exactly [-1, -1]
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(4, 50)) + rng.normal(size=(1, 50)) * 5
+    d = stats.paired_difference(x, x + 1.0, stats.mean, 500)
+    assert (d.value, d.ci_low, d.ci_high) == pytest.approx((-1.0, -1.0, -1.0))
+    assert (d.n_runs, d.n_games) == (4, 200)
+    with pytest.raises(ValueError, match="same replicates and games"):
+        stats.paired_difference(x, x[:3])
+
+
+def test_t_interval_and_run_level_probability_of_improvement():
+    m, low, high = stats.t_interval([1.0, 2.0, 3.0])
+    assert m == 2.0 and (high - m) == pytest.approx(4.302652729749464 * 1.0 / np.sqrt(3))  # t_{0.975, 2}
+    assert stats.t_interval([5.0]) is None
+    # rliable's run-level P(X > Y): 3 runs above 3 runs is 1, whatever the games inside them
+    e = stats.run_probability_of_improvement([5.0, 6.0, 7.0], [1.0, 2.0, 3.0], 300)
+    assert (e.value, e.ci_low, e.ci_high) == (1.0, 1.0, 1.0)
+    assert stats.run_probability_of_improvement([1.0, 3.0], [2.0, 2.0], 300).value == 0.5
+
+
+def test_shared_probability_of_improvement_pairs_games():
+    # X beats Y by 1 on every game, though games spread far more than that: paired, P(X > Y) per game is not
+    # resampled away from its value by unrelated games
+    rng = np.random.default_rng(4)
+    y = rng.normal(size=(3, 80)) * 0 + rng.normal(size=(1, 80)) * 10
+    e = stats.probability_of_improvement(list(y + 1.0), list(y), 300, shared_games=True)
+    assert e.value == pytest.approx(stats.prob_greater((y + 1).ravel(), y.ravel()))
+    assert e.ci_high - e.ci_low < 0.2

@@ -1,0 +1,311 @@
+"""replicates.py — the report of bases as replicates (pipeline.py --replicates): one row per base, paired statistics.
+
+    python replicates.py runs/breakout_replicates                       # writes into the folder
+    python replicates.py runs/breakout_replicates --out results/minatar/breakout
+
+A replicate is one base seed: its run to a plateau, its checkpoint (chosen by independent selection games), its
+stage-2 buffer, and every compared agent trained once from them. Every agent of every replicate plays the same
+whole games (one whole-game seed, game j from the same start and random stream), so the scores form one
+(replicates x games) matrix per agent and the statistics resample replicates and game indices together, the same
+indices for every agent (stats.py, shared_games). Reads <folder>/replicates_sweep.json and each replicate's pipeline.json,
+whole_games.json and run folders; writes into --out:
+  replicates.md      the bases (plateau, checkpoint, budget), the agents, the paired differences and the verdict
+  replicates.json    every number of the tables, with the commit(s) and seeds they come from
+  replicates.png     per agent: mean with its 95% CI and each replicate's mean; the ECDF of the game scores
+  curves/<replicate>/<run>.json   each run's training curve in 50 points: score, entropy, KL, the alphas
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import tyro
+
+import stats
+
+# the whole-game agents in table order, and the controls Memento-PNN (score selector) is compared with
+AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "fresh_memento_score",
+          "memento_pnn_score", "memento_pnn_learned")
+PAIRS = (("memento_pnn_score", "base_final"), ("memento_pnn_score", "memento_score"),
+         ("memento_pnn_score", "pnn_normal"), ("memento_pnn_score", "fresh_memento_score"),
+         ("memento_pnn_score", "base_checkpoint"), ("memento_score", "base_final"), ("memento", "base_final"))
+WHAT_IT_TESTS = {"base_final": "more training on the normal game", "memento_score": "the Memento agent, same switch",
+                 "pnn_normal": "a new column on the normal game", "fresh_memento_score": "what the laterals buy",
+                 "base_checkpoint": "the checkpoint itself"}
+CURVE_POINTS = 50
+
+
+@dataclass
+class Args:
+    folder: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="FOLDER")]
+    """a replicate sweep's folder (pipeline.py --replicates --out FOLDER)"""
+    out: str | None = None
+    """where to write the report (default: FOLDER)"""
+    bootstrap_resamples: int = stats.NUM_RESAMPLES
+    """resamples of every bootstrap CI"""
+    bootstrap_seed: int = stats.BOOTSTRAP_SEED
+    """seed of the bootstrap"""
+
+
+class ReportError(ValueError):
+    pass
+
+
+def read_json(path: Path, what: str) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ReportError(f"{path}: not found, expected {what}") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise ReportError(f"{path}: not readable JSON ({' '.join(str(e).split())}), expected {what}") from None
+
+
+# ----- reading the replicates ---------------------------------------------------------------------------------------
+def read_replicates(folder: Path) -> list[dict]:
+    """Per replicate (base seed): its folder, status, plateau, checkpoint, budget and whole-game scores."""
+    sweep = read_json(folder / "replicates_sweep.json", "the record of pipeline.py --replicates")
+    if not isinstance(sweep.get("games"), dict) or not sweep["games"]:
+        raise ReportError(f"{folder / 'replicates_sweep.json'}: field 'games' is missing or empty, expected one entry per "
+                          f"base seed")
+    replicates = []
+    for seed, entry in sorted(sweep["games"].items(), key=lambda kv: int(kv[0])):
+        sub = folder / entry["out"]
+        record = read_json(sub / "pipeline.json", "a pipeline record")
+        c1 = record.get("selections", {}).get("c1", {})
+        base = record["stages"].get(f"c1_base_s{seed}", {})
+        r = {"seed": int(seed), "folder": entry["out"], "status": entry.get("status"),
+             "plateau_step": (c1.get("plateau_steps") or {}).get(f"c1_base_s{seed}"),
+             "checkpoint": c1.get("checkpoint"), "checkpoint_agent_steps": c1.get("checkpoint_agent_steps"),
+             "selection": (c1.get("selected") or {}).get(f"c1_base_s{seed}"), "base_wall_s": base.get("wall_s"),
+             "commits": sorted({str(s.get("code", {}).get("commit"))[:12] for s in record["stages"].values()
+                                if s.get("status") == "done"}),
+             "budget": None, "scores": {}, "args": record.get("args", {})}
+        train = next((s for n, s in record["stages"].items() if n.startswith("c2_") and s.get("argv")), None)
+        if train is not None and "--total-timesteps" in train["argv"]:
+            r["budget"] = int(train["argv"][train["argv"].index("--total-timesteps") + 1])
+        games = sub / "whole_games.json"
+        if r["status"] == "done" and games.is_file():
+            data = read_json(games, "whole-game scores")
+            r["whole_game_seed"], r["games_per_seed"] = data.get("eval_seed"), data.get("games_per_seed")
+            for agent, a in data["agents"].items():
+                r["scores"][agent] = np.asarray(a["seeds"][str(seed)], float)
+        replicates.append(r)
+    return replicates
+
+
+def score_matrices(replicates: list[dict]) -> tuple[dict[str, np.ndarray], list[int]]:
+    """(replicates x games) per agent, over the replicates that played every agent's games (the same count)."""
+    complete = [r for r in replicates if r["scores"]]
+    if not complete:
+        return {}, []
+    agents = [a for a in AGENTS if all(a in r["scores"] for r in complete)]
+    sizes = {r["scores"][a].size for r in complete for a in agents}
+    if len(sizes) != 1:
+        raise ReportError(f"whole games: replicates played {sorted(sizes)} games per agent, expected one count "
+                          f"(the same whole-game seed and --whole-games in every replicate)")
+    seeds = {r.get("whole_game_seed") for r in complete}
+    if len(seeds) != 1:
+        raise ReportError(f"whole games: the replicates used whole-game seeds {sorted(map(str, seeds))}, expected one "
+                          f"(paired games)")
+    return {a: np.stack([r["scores"][a] for r in complete]) for a in agents}, [r["seed"] for r in complete]
+
+
+# ----- statistics ---------------------------------------------------------------------------------------------------
+def agent_table(matrices: dict[str, np.ndarray], resamples: int, seed: int) -> dict:
+    table = {}
+    for agent, m in matrices.items():
+        means = m.mean(1)
+        mean = stats.estimate([list(m)], stats.mean, resamples, seed, shared_games=True)
+        iqm = stats.estimate([list(m)], stats.iqm, resamples, seed, shared_games=True)
+        t = stats.t_interval(means)
+        table[agent] = {"n_replicates": int(m.shape[0]), "games_per_replicate": int(m.shape[1]),
+                        "distinct_scores": int(np.unique(m).size),
+                        "mean": [mean.value, mean.ci_low, mean.ci_high], "iqm": [iqm.value, iqm.ci_low, iqm.ci_high],
+                        "t_interval": list(t) if t else None, "replicate_means": means.tolist()}
+    return table
+
+
+def pair_table(matrices: dict[str, np.ndarray], resamples: int, seed: int) -> dict:
+    table = {}
+    for x, y in PAIRS:
+        if x not in matrices or y not in matrices:
+            continue
+        d = stats.paired_difference(matrices[x], matrices[y], stats.mean, resamples, seed)
+        t = stats.t_interval((matrices[x] - matrices[y]).mean(1))
+        per_game = stats.probability_of_improvement(list(matrices[x]), list(matrices[y]), resamples, seed,
+                                                    shared_games=True)
+        per_run = stats.run_probability_of_improvement(matrices[x].mean(1), matrices[y].mean(1), resamples, seed)
+        low = d.ci_low if t is None else max(d.ci_low, t[1])  # the verdict needs both intervals to agree
+        high = d.ci_high if t is None else min(d.ci_high, t[2])
+        verdict = ("higher" if d.ci_low > 0 and (t is None or t[1] > 0) else
+                   "lower" if d.ci_high < 0 and (t is None or t[2] < 0) else "not distinguishable")
+        table[f"{x}_minus_{y}"] = {"x": x, "y": y, "difference": [d.value, d.ci_low, d.ci_high],
+                                   "t_interval": list(t) if t else None,
+                                   "p_per_game": [per_game.value, per_game.ci_low, per_game.ci_high],
+                                   "p_per_run": [per_run.value, per_run.ci_low, per_run.ci_high],
+                                   "verdict": verdict, "both_agree": [low, high]}
+    return table
+
+
+# ----- curves -------------------------------------------------------------------------------------------------------
+def compact_curve(metrics_path: Path, points: int = CURVE_POINTS) -> dict | None:
+    """A run's metrics.jsonl in `points` evenly spaced updates: smoothed score, entropy, KL, beta, the alphas."""
+    if not metrics_path.is_file():
+        return None
+    records = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    records = [r for r in records if "ppo/kl" in r]
+    if not records:
+        return None
+    keep = sorted(set(np.linspace(0, len(records) - 1, min(points, len(records))).round().astype(int).tolist()))
+    keys = ["charts/smoothed_game_score", "losses/entropy", "ppo/kl", "ppo/kl_coeff",
+            *sorted({k for r in records for k in r if k.startswith("pnn/alpha/")})]
+    curve = {"global_step": [records[i]["global_step"] for i in keep]}
+    for k in keys:
+        curve[k] = [records[i].get(k) for i in keep]
+    return curve
+
+
+def write_curves(folder: Path, out: Path, replicates: list[dict]) -> list[str]:
+    written = []
+    for r in replicates:
+        for run in sorted((folder / r["folder"] / "runs").glob("*")):
+            curve = compact_curve(run / "metrics.jsonl")
+            if curve is None:
+                continue
+            path = out / "curves" / r["folder"] / f"{run.name}.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(curve) + "\n")
+            written.append(str(path.relative_to(out)))
+    return written
+
+
+# ----- tables and figure --------------------------------------------------------------------------------------------
+def ci(v: list[float] | None, digits: int = 2) -> str:
+    if v is None:
+        return "—"
+    return f"{v[0]:.{digits}f} [{v[1]:.{digits}f}, {v[2]:.{digits}f}]"
+
+
+def steps(x) -> str:
+    return "—" if x is None else f"{int(x):,}"
+
+
+def markdown(result: dict) -> str:
+    reps, agents, pairs = result["replicates"], result["agents"], result["pairs"]
+    kept = [r for r in reps if r["status"] == "done"]
+    n = len(result["replicate_seeds"])
+    md = [f"# {result['env_id']}: bases as replicates\n",
+          f"{len(reps)} base seeds, {len(kept)} plateaued and completed, {n} in the statistics "
+          f"({', '.join(map(str, result['replicate_seeds'])) or 'none'}). Commits: {', '.join(result['commits'])}.\n",
+          "## The bases\n",
+          "| base seed | status | plateau at (agent steps) | checkpoint | its agent steps | selection mean [95% CI] "
+          "| compared agents' budget | budget / checkpoint steps |", "|---|---|---|---|---|---|---|---|"]
+    for r in reps:
+        sel = r["selection"]
+        sel_text = f"{sel['mean']:.2f} [{sel['ci95'][0]:.2f}, {sel['ci95'][1]:.2f}]" if sel else "—"
+        ratio = (f"{r['budget'] / r['checkpoint_agent_steps']:.2f}x" if r["budget"] and r["checkpoint_agent_steps"]
+                 else "—")
+        status = r["status"] if r["status"] != "left_out" else "left out: no plateau"
+        md.append(f"| {r['seed']} | {status} | {steps(r['plateau_step'])} | {r['checkpoint'] or '—'} | "
+                  f"{steps(r['checkpoint_agent_steps'])} | {sel_text} | {steps(r['budget'])} | {ratio} |")
+    if not agents:
+        md.append("\nNo replicate has whole games yet.")
+        return "\n".join(md) + "\n"
+    games = next(iter(agents.values()))["games_per_replicate"]
+    md += ["", "## Whole games from the real start\n",
+           f"{n} replicates x {games} games per agent, whole-game seed {result['whole_game_seed']} (disjoint from the "
+           f"buffer, selection and probe seeds): every agent and replicate plays the same {games} games, so an "
+           f"agent's numbers rest on {games} distinct games and {n} bases. Mean and IQM CIs: the bootstrap that draws "
+           f"replicates and game indices together ({result['bootstrap']['resamples']:,} resamples, seed "
+           f"{result['bootstrap']['seed']}); t-interval: Student's t over the {n} replicate means (what {n} bases "
+           f"support).\n",
+           "| agent | replicates | mean [95% CI] | IQM [95% CI] | t-interval over replicate means | replicate means |",
+           "|---|---|---|---|---|---|"]
+    for agent, a in agents.items():
+        md.append(f"| {agent} | {a['n_replicates']} | {ci(a['mean'])} | {ci(a['iqm'])} | {ci(a['t_interval'])} | "
+                  f"{', '.join(f'{m:.2f}' for m in a['replicate_means'])} |")
+    md += ["", "## Paired differences\n",
+           "X − Y game by game on the same replicates and games. P(X > Y) per game: the chance that a random game "
+           "of X scores above a random game of Y (ties 1/2), its CI from the shared resample; per run: rliable's, "
+           "over replicate means, its CI from resampling each agent's replicates. Verdict: higher / lower when the "
+           "bootstrap CI and the t-interval of the difference both exclude 0.\n",
+           "| X − Y | what Y tests | difference [95% CI] | t-interval | P(X > Y) per game | P(X > Y) per run "
+           "(rliable) | verdict |", "|---|---|---|---|---|---|---|"]
+    for p in pairs.values():
+        md.append(f"| {p['x']} − {p['y']} | {WHAT_IT_TESTS.get(p['y'], '')} | {ci(p['difference'])} | "
+                  f"{ci(p['t_interval'])} | {ci(p['p_per_game'], 3)} | {ci(p['p_per_run'], 3)} | {p['verdict']} |")
+    return "\n".join(md) + "\n"
+
+
+def plot(path: Path, result: dict, matrices: dict[str, np.ndarray]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agents = list(result["agents"])
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 0.5 * len(agents) + 2.5))
+    for i, agent in enumerate(agents):
+        a = result["agents"][agent]
+        y = len(agents) - 1 - i
+        left.errorbar(a["mean"][0], y, xerr=[[a["mean"][0] - a["mean"][1]], [a["mean"][2] - a["mean"][0]]],
+                      fmt="o", color="black", capsize=4)
+        left.plot(a["replicate_means"], [y] * len(a["replicate_means"]), "|", color="tab:red", ms=12)
+        scores = np.sort(matrices[agent].ravel())
+        right.step(scores, np.arange(1, scores.size + 1) / scores.size, where="post", label=agent)
+    left.set_yticks(range(len(agents)), agents[::-1])
+    left.set_xlabel("mean game score (95% CI; red ticks: replicate means)")
+    left.set_title(f"{result['env_id']}: {len(result['replicate_seeds'])} bases", fontsize=10)
+    right.set_xlabel("game score")
+    right.set_ylabel("fraction of games <= score")
+    right.set_title("ECDF of all games (replicates pooled)", fontsize=10)
+    right.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def report(args: Args) -> dict:
+    folder = Path(args.folder)
+    out = Path(args.out) if args.out else folder
+    out.mkdir(parents=True, exist_ok=True)
+    replicates = read_replicates(folder)
+    matrices, seeds = score_matrices(replicates)
+    env_id = next((r["args"].get("env_id") for r in replicates if r["args"]), "?")
+    result = {"env_id": env_id, "replicate_seeds": seeds,
+              "whole_game_seed": next((r.get("whole_game_seed") for r in replicates if r["scores"]), None),
+              "commits": sorted({c for r in replicates for c in r["commits"]}),
+              "bootstrap": {"resamples": args.bootstrap_resamples, "seed": args.bootstrap_seed,
+                            "confidence": stats.CONFIDENCE},
+              "replicates": [{k: v for k, v in r.items() if k not in ("scores", "args")} for r in replicates],
+              "agents": agent_table(matrices, args.bootstrap_resamples, args.bootstrap_seed),
+              "pairs": pair_table(matrices, args.bootstrap_resamples, args.bootstrap_seed)}
+    result["curves"] = write_curves(folder, out, replicates)
+    (out / "replicates.json").write_text(json.dumps(result, indent=1) + "\n")
+    (out / "replicates.md").write_text(markdown(result))
+    if matrices:
+        plot(out / "replicates.png", result, matrices)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
+    try:
+        result = report(args)
+    except ReportError as e:
+        raise SystemExit(f"error: {' '.join(str(e).split())}") from None
+    out = Path(args.out or args.folder)
+    print(f"{result['env_id']}: {len(result['replicate_seeds'])} replicates in the statistics; "
+          f"{out / 'replicates.md'}")
+    for p in result["pairs"].values():
+        print(f"  {p['x']} - {p['y']}: {ci(p['difference'])} (t {ci(p['t_interval'])}): {p['verdict']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

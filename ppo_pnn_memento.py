@@ -1329,15 +1329,15 @@ def train(args: Args) -> dict:
 # ----- command line: --help in Args' sections, the flags flat as CleanRL's (cli.py) ---------------------------------
 # the first field of each section of Args (as its comments divide it) -> the --help group it opens and its title
 HELP_SECTIONS = {"exp_name": ("run", "Run, logging and hardware"),
-                 "env_id": ("stage", "Game and stage inputs (the five modes: base, continued base, Memento-PNN, "
-                                     "Memento, PNN on the normal game; see the description above)"),
+                 "env_id": ("stage", "Game and stage inputs (the six modes: base, fresh Memento, continued base, "
+                                     "Memento-PNN, Memento, PNN on the normal game; see the description above)"),
                  "learning_rate": ("ppo", "PPO: Table 4.1 and RLlib's Atari PPO, as the thesis ran it"),
                  "save_every_updates": ("checkpoints", "Checkpoints and plateau")}
 # what a flag does when it is not given, for --help instead of "(default: None)"
 HELP_UNSET = {"run_name": "{env_id}__{exp_name}__{seed}__{unix time}, as CleanRL",
               "wandb_entity": "your wandb default entity", "wandb_group": "none", "wandb_job_type": "none",
-              "env_id": "the checkpoint's game, else BreakoutNoFrameskip-v4",
-              "init_checkpoint": "none: a fresh base agent", "memento_buffer": "none: the normal game",
+              "env_id": "the checkpoint's (or the buffer's) game, else BreakoutNoFrameskip-v4",
+              "init_checkpoint": "none: a fresh network (the base agent, or fresh Memento with --memento-buffer)", "memento_buffer": "none: the normal game",
               "resume": "none: a new run", "max_grad_norm": "off, as in the thesis",
               "add_column": "yes with --memento-buffer (Memento-PNN), no without (base final)",
               "plateau_min_games": "--score-window-episodes"}

@@ -22,8 +22,21 @@ per-game scores (one score per run is an array of length 1). Every statistic is 
     run_probability_of_improvement: rliable's, over runs: P(mean of a run of X > mean of a run of Y).
   - std over seeds: ddof 1; None (shown as "—") for n = 1.
 
-Coverage of the 95% CI of the mean, measured by `python stats.py` (2026-12-20, 400 repeats each; synthetic runs
-that share their games: score[r, g] = run effect r + game effect g + noise):
+Coverage of the 95% CI of the mean, measured by `python stats.py` (2026-12-20, 400 repeats each, 400 resamples;
+synthetic runs that share 200 games: score[r, g] = run_sd N_r + game_sd N_g + noise_sd N_rg, true mean 0):
+
+    runs  run sd  game sd  noise sd | shared bootstrap  independent bootstrap  t over run means
+       5    0.00     1.00      0.00 |            0.943                  0.627             0.000 (identical runs)
+       5    0.05     1.00      0.20 |            0.935                  0.682             0.595
+       5    0.50     1.00      0.30 |            0.853                  0.800             0.953
+       3    0.50     1.00      0.30 |            0.760                  0.723             0.963
+      10    0.50     1.00      0.30 |            0.870                  0.850             0.910
+       5    1.00     0.20      1.00 |            0.807                  0.815             0.960
+
+When the games dominate (rows 1-2) the shared bootstrap holds its 95% and the independent one does not; when the
+runs (bases) differ, the percentile bootstrap over 3-10 runs is too narrow (0.76-0.87) and the t-interval over the
+run means covers (0.91-0.96), while it fails when the games dominate (the run means share the games' noise). Neither
+interval alone is safe at 3-10 replicates: replicates.py's verdict asks both to exclude 0.
 """
 
 from __future__ import annotations
@@ -255,5 +268,5 @@ if __name__ == "__main__":
     print("coverage of the 95% CI of the mean, runs sharing 200 games (score = run + game + noise effects)")
     print(f"{'runs':>4s} {'run sd':>6s} {'game sd':>7s} {'noise sd':>8s} {'shared':>7s} {'indep.':>7s} {'t (runs)':>8s}")
     for row in synthetic_coverage():
-        print(f"{row['runs']:4d} {row['run_sd']:6.1f} {row['game_sd']:7.1f} {row['noise_sd']:8.1f} "
+        print(f"{row['runs']:4d} {row['run_sd']:6.2f} {row['game_sd']:7.2f} {row['noise_sd']:8.2f} "
               f"{row['shared']:7.3f} {row['independent']:7.3f} {row['t']:8.3f}")

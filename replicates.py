@@ -84,7 +84,7 @@ def read_replicates(folder: Path) -> list[dict]:
              "selection": (c1.get("selected") or {}).get(f"c1_base_s{seed}"), "base_wall_s": base.get("wall_s"),
              "commits": sorted({str(s.get("code", {}).get("commit"))[:12] for s in record["stages"].values()
                                 if s.get("status") == "done"}),
-             "budget": None, "scores": {}, "args": record.get("args", {})}
+             "budget": None, "scores": {}, "shares": {}, "args": record.get("args", {})}
         train = next((s for n, s in record["stages"].items() if n.startswith("c2_") and s.get("argv")), None)
         if train is not None and "--total-timesteps" in train["argv"]:
             r["budget"] = int(train["argv"][train["argv"].index("--total-timesteps") + 1])
@@ -94,6 +94,8 @@ def read_replicates(folder: Path) -> list[dict]:
             r["whole_game_seed"], r["games_per_seed"] = data.get("eval_seed"), data.get("games_per_seed")
             for agent, a in data["agents"].items():
                 r["scores"][agent] = np.asarray(a["seeds"][str(seed)], float)
+                if (a.get("column_shares") or {}).get(str(seed)):  # agent steps per column, switching agents only
+                    r["shares"][agent] = a["column_shares"][str(seed)]
         replicates.append(r)
     return replicates
 
@@ -116,9 +118,10 @@ def score_matrices(replicates: list[dict]) -> tuple[dict[str, np.ndarray], list[
 
 
 # ----- statistics ---------------------------------------------------------------------------------------------------
-def agent_table(matrices: dict[str, np.ndarray], resamples: int, seed: int) -> dict:
+def agent_table(matrices: dict[str, np.ndarray], resamples: int, seed: int, replicates: list[dict]) -> dict:
     table = {}
     for agent, m in matrices.items():
+        shares = [r["shares"][agent] for r in replicates if r["scores"] and agent in r["shares"]]
         means = m.mean(1)
         mean = stats.estimate([list(m)], stats.mean, resamples, seed, shared_games=True)
         iqm = stats.estimate([list(m)], stats.iqm, resamples, seed, shared_games=True)
@@ -126,7 +129,8 @@ def agent_table(matrices: dict[str, np.ndarray], resamples: int, seed: int) -> d
         table[agent] = {"n_replicates": int(m.shape[0]), "games_per_replicate": int(m.shape[1]),
                         "distinct_scores": int(np.unique(m).size),
                         "mean": [mean.value, mean.ci_low, mean.ci_high], "iqm": [iqm.value, iqm.ci_low, iqm.ci_high],
-                        "t_interval": list(t) if t else None, "replicate_means": means.tolist()}
+                        "t_interval": list(t) if t else None, "replicate_means": means.tolist(),
+                        "column_shares": np.mean(shares, axis=0).tolist() if shares else None}
     return table
 
 
@@ -224,11 +228,15 @@ def markdown(result: dict) -> str:
            f"replicates and game indices together ({result['bootstrap']['resamples']:,} resamples, seed "
            f"{result['bootstrap']['seed']}); t-interval: Student's t over the {n} replicate means (what {n} bases "
            f"support).\n",
-           "| agent | replicates | mean [95% CI] | IQM [95% CI] | t-interval over replicate means | replicate means |",
-           "|---|---|---|---|---|---|"]
+           "| agent | replicates | mean [95% CI] | IQM [95% CI] | t-interval over replicate means | replicate means "
+           "| agent steps per column |", "|---|---|---|---|---|---|---|"]
     for agent, a in agents.items():
+        shares = a["column_shares"]
+        share_text = "—" if not shares else ", ".join(f"c{i + 1} {x:.2f}" for i, x in enumerate(shares))
+        if shares and max(shares[1:], default=0.0) < 0.01:
+            share_text += " (never hands over: plays as column 1)"
         md.append(f"| {agent} | {a['n_replicates']} | {ci(a['mean'])} | {ci(a['iqm'])} | {ci(a['t_interval'])} | "
-                  f"{', '.join(f'{m:.2f}' for m in a['replicate_means'])} |")
+                  f"{', '.join(f'{m:.2f}' for m in a['replicate_means'])} | {share_text} |")
     md += ["", "## Paired differences\n",
            "X − Y game by game on the same replicates and games. P(X > Y) per game: the chance that a random game "
            "of X scores above a random game of Y (ties 1/2), its CI from the shared resample; per run: rliable's, "
@@ -282,8 +290,8 @@ def report(args: Args) -> dict:
               "commits": sorted({c for r in replicates for c in r["commits"]}),
               "bootstrap": {"resamples": args.bootstrap_resamples, "seed": args.bootstrap_seed,
                             "confidence": stats.CONFIDENCE},
-              "replicates": [{k: v for k, v in r.items() if k not in ("scores", "args")} for r in replicates],
-              "agents": agent_table(matrices, args.bootstrap_resamples, args.bootstrap_seed),
+              "replicates": [{k: v for k, v in r.items() if k not in ("scores", "shares", "args")} for r in replicates],
+              "agents": agent_table(matrices, args.bootstrap_resamples, args.bootstrap_seed, replicates),
               "pairs": pair_table(matrices, args.bootstrap_resamples, args.bootstrap_seed)}
     result["curves"] = write_curves(folder, out, replicates)
     (out / "replicates.json").write_text(json.dumps(result, indent=1) + "\n")

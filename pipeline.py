@@ -247,7 +247,8 @@ def plan_stages(args: Args) -> list[Stage]:
                 for agent, top in STACKED_AGENTS.items():
                     stack = f"stack_{agent}_s{s}"
                     stages.append(Stage(stack, "stack", 2, agent, s, (*selects, train_name(2, top, s))))
-                    stages.append(Stage(whole_game_name(agent, s), "whole_game", 2, agent, s, (stack, "c1_eval")))
+                    stages.append(Stage(whole_game_name(agent, s), "whole_game", 2, agent, s,
+                                        (stack, "c1_eval")))
             stages.append(Stage(whole_game_name("memento_pnn_score", s), "whole_game", 2, "memento_pnn_score", s,
                                 (pnn, "c1_eval")))
             stages.append(Stage(f"probe_s{s}", "probe", 2, "memento_pnn_learned", s, (pnn, "c1_eval")))
@@ -1084,7 +1085,43 @@ class Pipeline:
             result = subprocess.run([self.python, str(REPORT), str(self.out)])
             if result.returncode != 0:
                 print("warning: report.py failed", file=sys.stderr, flush=True)
+            elif (self.out / "headline.json").is_file():
+                self.print_headline()
         return 0
+
+    def print_headline(self) -> None:
+        """The answer, after the paths: each agent's whole-game mean with its CI, Memento-PNN's paired differences
+        against the controls, the best agent, the wall time, and what a budget of this size can show."""
+        source = json.loads((self.out / "headline.json").read_text())["sources"][0]
+        agents = source["agents"]
+        print("\nheadline (whole games from the real start, mean [95% CI], every seed on the same games):", flush=True)
+        for name, a in agents.items():
+            low, high = a["mean"]["ci95"]
+            print(f"  {name:22s} {a['mean']['value']:7.2f} [{low:.2f}, {high:.2f}]  ({a['n_seeds']} seed(s) x "
+                  f"{a['n_games'] // max(a['n_seeds'], 1)} games)", flush=True)
+        for d in (source.get("paired_differences") or {}).values():
+            if d is not None:
+                print(f"  {d['x']} - {d['y']}: {d['value']:+.2f} [{d['ci95'][0]:+.2f}, {d['ci95'][1]:+.2f}] (paired, "
+                      f"{d['n_seeds']} seed(s))", flush=True)
+        best = max(agents, key=lambda n: agents[n]["mean"]["value"])
+        wall = sum(self.rec(s.name).get("wall_s", 0.0) for s in self.stages)
+        print(f"  best agent: {best}; stage wall time {wall / 60:.1f} min in all", flush=True)
+        c1 = self.record["selections"].get("c1", {})
+        steps = c1.get("checkpoint_agent_steps") or read_train_state(self.out / c1["checkpoint"])["global_step"]
+        argv = self.rec(train_name(2, "memento_pnn", self.args.seeds[0])).get("argv") or []
+        budget = int(argv[argv.index("--total-timesteps") + 1]) if "--total-timesteps" in argv else None
+        ratio = budget / steps if budget and steps else None
+        plateaued = all(v is not None for v in (c1.get("plateau_steps") or {}).values()) and c1.get("plateau_steps")
+        base = "plateaued" if plateaued else "did not plateau (or was not required to)"
+        if ratio is None or ratio < 0.6 or not plateaued:
+            print(f"  what this can show: the compared agents trained {ratio or 0:.2f}x the base checkpoint's agent "
+                  f"steps (the thesis: 0.6x-2.8x) from a base that {base}; at such a budget the numbers test the "
+                  f"machinery, not the thesis's claim (a Memento-PNN below its controls is expected here, not a "
+                  f"broken install); docs/results.md has the experiments", flush=True)
+        else:
+            print(f"  what this can show: compared agents at {ratio:.2f}x the plateaued base's steps, "
+                  f"{len(self.args.seeds)} seed(s) from one base (base variance is in no CI: pipeline.py --replicates "
+                  f"makes the bases the replicates)", flush=True)
 
 
 def load_record(out: Path, env_id: str) -> dict | None:

@@ -70,8 +70,8 @@ def read_replicates(folder: Path) -> list[dict]:
     """Per replicate (base seed): its folder, status, plateau, checkpoint, budget and whole-game scores."""
     sweep = read_json(folder / "replicates_sweep.json", "the record of pipeline.py --replicates")
     if not isinstance(sweep.get("games"), dict) or not sweep["games"]:
-        raise ReportError(f"{folder / 'replicates_sweep.json'}: field 'games' is missing or empty, expected one entry per "
-                          f"base seed")
+        raise ReportError(f"{folder / 'replicates_sweep.json'}: field 'games' is missing or empty, expected one "
+                          f"entry per base seed")
     replicates = []
     for seed, entry in sorted(sweep["games"].items(), key=lambda kv: int(kv[0])):
         sub = folder / entry["out"]

@@ -862,9 +862,21 @@ def whole_game_headline(data: dict, resamples: int, seed: int) -> dict:
                                              "n_seeds_y": len(runs[y]), "n_games_y": agents[y]["n_games"]}
         else:
             improvements[f"{x}_over_{y}"] = None
+    differences = {}
+    for x, y in IMPROVEMENT_PAIRS:  # game by game, on the seeds both agents have (they play the same games)
+        seeds = sorted(set(data["agents"].get(x, {}).get("seeds", {})) & set(data["agents"].get(y, {}).get("seeds", {})),
+                       key=int)
+        xs = [np.asarray(data["agents"][x]["seeds"][k], float) for k in seeds]
+        ys = [np.asarray(data["agents"][y]["seeds"][k], float) for k in seeds]
+        if not seeds or len({v.size for v in xs + ys}) != 1:
+            differences[f"{x}_minus_{y}"] = None
+            continue
+        d = stats.paired_difference(xs, ys, stats.mean, resamples, seed)
+        differences[f"{x}_minus_{y}"] = {"x": x, "y": y, "value": d.value, "ci95": [d.ci_low, d.ci_high],
+                                         "n_seeds": len(seeds), "n_games": d.n_games}
     return {key: data.get(key) for key in ("env_id", "eval_seed", "buffer_seeds", "select_seed", "probe_game_seeds",
                                            "games_per_seed", "base_checkpoint", "commit", "dirty")} | {"agents": agents, "probability_of_improvement": improvements,
-                                                        "notes": notes}
+                                                        "paired_differences": differences, "notes": notes}
 
 
 def fmt_ci(entry: dict) -> str:
@@ -1041,7 +1053,8 @@ def write_whole_games(out: Path, items: list[tuple[str, Path, dict]], resamples:
     heads = [(label, path, data, whole_game_headline(data, resamples, seed)) for label, path, data in items]
     write_text(out / "whole_games.md", whole_games_md([(lb, p, h) for lb, p, _, h in heads], resamples, seed))
     headline = {"bootstrap": {"resamples": resamples, "seed": seed, "confidence": stats.CONFIDENCE,
-                              "scheme": "stratified percentile bootstrap: seeds, then games within each seed"},
+                              "scheme": "percentile bootstrap over seeds and game indices together (every seed "
+                                        "plays the same games: shared_games)"},
                 "legend": WHOLE_GAME_AGENTS,
                 "sources": [{"label": lb, "file": str(p)} | h for lb, p, _, h in heads]}
     write_text(out / "headline.json", json.dumps(headline, indent=2) + "\n")

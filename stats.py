@@ -266,7 +266,8 @@ def synthetic_coverage(repeats: int = 400, resamples: int = 400) -> list[dict]:
 
 if __name__ == "__main__":
     print("coverage of the 95% CI of the mean, runs sharing 200 games (score = run + game + noise effects)")
-    print(f"{'runs':>4s} {'run sd':>6s} {'game sd':>7s} {'noise sd':>8s} {'shared':>7s} {'indep.':>7s} {'t (runs)':>8s}")
+    print(f"{'runs':>4s} {'run sd':>6s} {'game sd':>7s} {'noise sd':>8s} {'shared':>7s} {'indep.':>7s} "
+          f"{'t (runs)':>8s}")
     for row in synthetic_coverage():
         print(f"{row['runs']:4d} {row['run_sd']:6.2f} {row['game_sd']:7.2f} {row['noise_sd']:8.2f} "
               f"{row['shared']:7.3f} {row['independent']:7.3f} {row['t']:8.3f}")

@@ -102,6 +102,10 @@ def test_sigint_stops_the_pipeline_and_a_rerun_resumes_without_repeating_stages(
         assert path.stat().st_mtime_ns == mtime and sha256_file(path) == digest, path
     assert "skip: done, files match pipeline.json" in r["second"].stdout
     assert (r["out"] / "table_4_4.md").is_file()  # the pipeline ran the report at the end
+    # and ended with the answer: each agent's mean, the paired differences, the best agent, what the budget shows
+    assert "headline (whole games from the real start" in r["second"].stdout
+    assert "memento_pnn_score - base_final: " in r["second"].stdout and "best agent: " in r["second"].stdout
+    assert "what this can show: " in r["second"].stdout
 
     assert r["third"].returncode == 0, r["third"].stderr[-2000:]
     assert r["third"].stdout.count("skip: done") == len(second)

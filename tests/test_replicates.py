@@ -78,7 +78,8 @@ def test_the_report_pairs_the_same_games_across_agents_and_replicates(sweep):
     out, report = sweep
     result = json.loads((out / "replicates.json").read_text())
     assert result["replicate_seeds"] == [1, 2]
-    assert "fresh_memento_score" in result["agents"] and "memento_pnn_score_minus_fresh_memento_score" in result["pairs"]
+    assert "fresh_memento_score" in result["agents"]
+    assert "memento_pnn_score_minus_fresh_memento_score" in result["pairs"]
     for agent, a in result["agents"].items():
         assert a["n_replicates"] == 2 and a["games_per_replicate"] == 5
         scores = [json.loads((out / f"base_s{s}" / "whole_games.json").read_text())["agents"][agent]["seeds"][str(s)]

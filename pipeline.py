@@ -627,6 +627,20 @@ class Pipeline:
         where = f"cd {shlex.quote(str(self.out))} && "
         print(f"==> [{stage.name}] {action}: {where}{shlex.join(cmd)}", flush=True)
 
+    def planned_steps_line(self) -> str:
+        """The size of what is left to train, before it starts: agent steps, and hours at this VM's measured rates."""
+        left = [st for st in self.stages if st.kind == "train" and self.rec(st.name)["status"] != "done"]
+        a = self.args
+        context = (a.context_budget_multiple * a.base_timesteps if a.context_budget_multiple > 0
+                   else a.context_timesteps)  # a multiple of the checkpoint's steps: at most of the base's cap
+        steps = sum(a.base_timesteps if st.agent == "base" else context for st in left)
+        from memento_env import is_atari_id
+
+        rate = 300 if is_atari_id(a.env_id) else 6000  # column-1 SPS of one trainer here (benchmarks/README.md)
+        return (f"planned: at most {steps:,.0f} agent steps in {len(left)} training stage(s) left (bases stop at "
+                f"their plateau); at this 2-core VM's column-1 rate (~{rate:,} SPS per trainer, 2026-12-20) about "
+                f"{steps / rate / 3600:,.1f} trainer-hours, more for later columns (Ctrl-C stops; a rerun continues)")
+
     # ---- dry run
     def dry(self) -> None:
         print(f"# dry run: {len(self.stages)} stages, cwd of every command = {self.out}", flush=True)
@@ -654,6 +668,7 @@ class Pipeline:
         print(f"pipeline {self.out}: {len(self.stages)} stages, {self.args.parallel} at a time"
               + ("" if self.wandb_flags else " (the trainer has no --wandb-group: runs are not grouped in wandb)"),
               flush=True)
+        print(self.planned_steps_line(), flush=True)
         running: dict[str, tuple[subprocess.Popen, threading.Thread, float]] = {}
         actions = self.check_done_stages()
         interrupts = []
@@ -1182,9 +1197,22 @@ def check_stage_flags(args: Args) -> None:
                                 f"{t.num_minibatches} (set them in --train-args)")
 
 
+EXTRA_FLAG_OPTIONS = ("--train-args", "--context-train-args", "--eval-args", "--probe-args")
+
+
+def check_flag_values(given: list[str]) -> None:
+    """`--train-args '--num-envs 8'` hands tyro a value that starts with --, which it reads as a flag ("Missing
+    value"): say which form works instead."""
+    for flag, value in zip(given, [*given[1:], ""]):
+        if flag in EXTRA_FLAG_OPTIONS and value.startswith("--"):
+            raise SystemExit(f"error: {flag} {value!r}: a value that starts with -- needs the = form: "
+                             f"{flag}={shlex.quote(value)}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
     given = sys.argv[1:] if argv is None else argv
+    check_flag_values(given)
+    args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
     try:
         if args.env_ids and any(a == "--env-id" or a.startswith("--env-id=") for a in given):
             raise PipelineError(f"--env-id {args.env_id} with --env-ids: expected one of them (--env-ids runs one "

@@ -106,6 +106,8 @@ def test_sigint_stops_the_pipeline_and_a_rerun_resumes_without_repeating_stages(
     assert "headline (whole games from the real start" in r["second"].stdout
     assert "memento_pnn_score - base_final: " in r["second"].stdout and "best agent: " in r["second"].stdout
     assert "what this can show: " in r["second"].stdout
+    # the first run said how much it would train before it started: 2 bases x 256 + 2 contexts x 5 agents x 256
+    assert "planned: at most 3,072 agent steps in 12 training stage(s) left" in r["first_log"]
 
     assert r["third"].returncode == 0, r["third"].stderr[-2000:]
     assert r["third"].stdout.count("skip: done") == len(second)

@@ -311,7 +311,10 @@ def test_launcher_input_errors_are_one_line(tmp_path):
              (["--env-ids", GAME, "MinAtar/Brekout-v1"], "--env-id MinAtar/Brekout-v1"),
              (["--env-id", GAME, "--env-ids", GAME, OTHER], "--env-id MinAtar/Breakout-v1 with --env-ids: expected"),
              (["--env-ids", OTHER, f"--env-id={GAME}"], "with --env-ids: expected one of them"),
-             (["--games-at-once", "-1"], "--games-at-once -1: expected >= 0"))
+             (["--games-at-once", "-1"], "--games-at-once -1: expected >= 0"),
+             (["--train-args", "--num-envs 8"], "--train-args '--num-envs 8': a value that starts with -- needs the "
+                                                "= form: --train-args='--num-envs 8'"),
+             (["--replicates", "--context-budget-multiple", "-1"], "--context-budget-multiple -1.0: expected >= 0"))
     for extra, message in cases:
         game = [] if any(a.startswith("--env-id") for a in extra) else ["--env-id", GAME]  # a sweep names its games
         code, _, stderr = main_output([*game, "--out", str(tmp_path / "x"), *extra])

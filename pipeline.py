@@ -1126,8 +1126,8 @@ class Pipeline:
         argv = self.rec(train_name(2, "memento_pnn", self.args.seeds[0])).get("argv") or []
         budget = int(argv[argv.index("--total-timesteps") + 1]) if "--total-timesteps" in argv else None
         ratio = budget / steps if budget and steps else None
-        plateaued = all(v is not None for v in (c1.get("plateau_steps") or {}).values()) and c1.get("plateau_steps")
-        base = "plateaued" if plateaued else "did not plateau (or was not required to)"
+        plateaued = (c1.get("plateau_steps") or {}).get(c1.get("chosen")) is not None  # the base the agents start from
+        base = "plateaued" if plateaued else "did not plateau"
         if ratio is None or ratio < 0.6 or not plateaued:
             print(f"  what this can show: the compared agents trained {ratio or 0:.2f}x the base checkpoint's agent "
                   f"steps (the thesis: 0.6x-2.8x) from a base that {base}; at such a budget the numbers test the "

@@ -70,8 +70,8 @@ def test_each_base_has_its_own_checkpoint_buffer_and_compared_agents(sweep):
         assert fresh["lineage"]["memento_buffer_sha256"] == p["stages"]["c1_eval"]["outputs"]["buffers/c1_buffer.npz"]
         stacked = load_checkpoint(sub / "whole_games" / f"fresh_memento_score_s{seed}.pt")
         assert stacked["mode"] == "stacked" and stacked["model"]["architecture"]["num_columns"] == 2
-    assert not np.array_equal(buffers[0].game_scores, buffers[1].game_scores) or \
-        buffers[0].metadata["provenance"]["checkpoint_sha256"] != buffers[1].metadata["provenance"]["checkpoint_sha256"]
+    # two bases, two checkpoints: each buffer was made from its own base's checkpoint
+    assert buffers[0].metadata["provenance"]["checkpoint_sha256"] != buffers[1].metadata["provenance"]["checkpoint_sha256"]
 
 
 def test_the_report_pairs_the_same_games_across_agents_and_replicates(sweep):

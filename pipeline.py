@@ -16,18 +16,28 @@ every path in their command lines, checkpoints and buffers is relative to that f
                 ck_base_final_s<seed>     --init-checkpoint C (no buffer; Adam and beta continue)  (--baselines)
                 ck_pnn_normal_s<seed>     --init-checkpoint C --add-column (a new column on the normal game: the
                                           capacity/plasticity control)                        (--baselines)
-                ck_eval                   the best ck_memento_pnn seed's best.pt, episodes started from
+                ck_fresh_memento_s<seed>  --memento-buffer buffers/c<k-1>_buffer.npz, no checkpoint (a fresh
+                                          network on the same states: what the laterals buy)  (--baselines)
+                ck_eval                   the chosen ck_memento_pnn seed's latest.pt, episodes started from
                                           buffers/c<k-1>_buffer.npz (Sec. 4.2.2) -> buffers/ck_buffer.npz
+      (k >= 3)                            Memento-PNN starts from c<k-1>'s chosen latest.pt; each control goes on
+                                          from its own c<k-1> run's latest.pt (memento on Memento-PNN's buffer,
+                                          --allow-foreign-buffer), fresh_memento starts fresh again
     whole games wg_<agent>[_s<seed>]      (--whole-games N > 0, contexts >= 2) every context-2 agent's final
                                           checkpoint (latest.pt) plays N whole games from the real start with
                                           --whole-game-seed, disjoint from every stage-2, selection and probe seed:
                                           base_checkpoint (C), base_final, memento, pnn_normal (its new column),
                                           memento_score (stack_memento_score_s<seed>: C's column, then the Memento
-                                          agent's, by the score selector), memento_pnn_score, memento_pnn_learned
-                                          (probe_s<seed>: column_selector.py) -> whole_games/<agent>_s<seed>.npz,
-                                          collected into whole_games.json
+                                          agent's, by the score selector), fresh_memento_score (the same with the
+                                          fresh network), memento_pnn_score, memento_pnn_learned (probe_s<seed>:
+                                          column_selector.py) -> whole_games/<agent>_s<seed>.npz, collected into
+                                          whole_games.json
+                wg_c<k>_<agent>_s<seed>   (k >= 3) the same agents of context k but the learned selector (and C):
+                                          the stacks hold the control's column of each context 2..k ->
+                                          whole_games/c<k>_<agent>_s<seed>.npz, collected into whole_games_c<k>.json
 C for context 2 is the candidate checkpoint with the highest mean over the independent selection games, over all base
-seeds (ties: the earlier seed); for k >= 3 it is the best.pt of the best ck-1 Memento-PNN seed (highest best_score).
+seeds (ties: the earlier seed); for k >= 3 it is the latest.pt of the best ck-1 Memento-PNN seed (highest best_score
+of its best.pt: a training-curve maximum; with --replicates each replicate has one seed, so nothing is chosen).
 
 Trainer runs land in <out>/runs/<stage name>/ (the trainer writes runs/<run_name> relative to its cwd), buffers
 in <out>/buffers/, each stage's output in <out>/logs/<stage name>.log, and <out>/pipeline.json records every
@@ -213,12 +223,35 @@ def selection_path(seed: int) -> str:
     return f"selections/{train_name(1, 'base', seed)}.json"
 
 
-def whole_game_name(agent: str, seed: int | None) -> str:
-    return f"wg_{agent}" + ("" if seed is None else f"_s{seed}")
+def context_prefix(context: int) -> str:
+    """Context 2's whole-game files keep their names; a later context's carry c<k>_."""
+    return "" if context == 2 else f"c{context}_"
 
 
-def whole_game_output(agent: str, seed: int | None) -> str:
-    return f"whole_games/{agent}" + ("" if seed is None else f"_s{seed}") + ".npz"
+def whole_game_name(agent: str, seed: int | None, context: int = 2) -> str:
+    return f"wg_{context_prefix(context)}{agent}" + ("" if seed is None else f"_s{seed}")
+
+
+def whole_game_output(agent: str, seed: int | None, context: int = 2) -> str:
+    return f"whole_games/{context_prefix(context)}{agent}" + ("" if seed is None else f"_s{seed}") + ".npz"
+
+
+def stacked_checkpoint(agent: str, seed: int, context: int = 2) -> str:
+    return f"whole_games/{context_prefix(context)}{agent}_s{seed}.pt"
+
+
+def whole_games_json(context: int) -> str:
+    return "whole_games.json" if context == 2 else f"whole_games_c{context}.json"
+
+
+def parent_runs(context: int, agent: str, seed: int, args: Args) -> tuple[str, ...]:
+    """The runs a context-k run starts from: the chosen checkpoint's (Memento-PNN; every agent at k = 2), or, from
+    k = 3 on, each control's own run of context k-1 (fresh_memento: none, a fresh network)."""
+    if context == 2:
+        return tuple(select_name(s) for s in args.base_seeds)
+    if agent == "memento_pnn":
+        return chain_stages(args, context - 1)
+    return () if agent == "fresh_memento" else (train_name(context - 1, agent, seed),)
 
 
 def plan_stages(args: Args) -> list[Stage]:
@@ -229,28 +262,38 @@ def plan_stages(args: Args) -> list[Stage]:
     agents = (("memento_pnn", "memento", "base_final", "pnn_normal", "fresh_memento") if args.baselines
               else ("memento_pnn",))
     for k in range(2, args.contexts + 1):
-        parents = selects if k == 2 else chain_stages(args, k - 1)
         for agent in agents:
             for s in args.seeds:
-                # base final and pnn_normal need no buffer: they may start as soon as the checkpoint is chosen
-                deps = parents if agent in ("base_final", "pnn_normal") else (*parents, f"c{k - 1}_eval")
-                stages.append(Stage(train_name(k, agent, s), "train", k, agent, s, deps))
+                # base final and pnn_normal need no buffer: they may start as soon as their checkpoint is there
+                buffer = () if agent in ("base_final", "pnn_normal") else (f"c{k - 1}_eval",)
+                stages.append(Stage(train_name(k, agent, s), "train", k, agent, s,
+                                    (*parent_runs(k, agent, s, args), *buffer)))
         stages.append(Stage(f"c{k}_eval", "eval", k, "eval", None, (*chain_stages(args, k), f"c{k - 1}_eval")))
     if args.whole_games > 0 and args.contexts >= 2:
         stages.append(Stage(whole_game_name("base_checkpoint", None), "whole_game", 2, "base_checkpoint", None,
                             selects))
-        for s in args.seeds:
-            pnn = train_name(2, "memento_pnn", s)
-            if args.baselines:
-                for agent in ("base_final", "memento", "pnn_normal"):
-                    stages.append(Stage(whole_game_name(agent, s), "whole_game", 2, agent, s, (train_name(2, agent, s),)))
-                for agent, top in STACKED_AGENTS.items():
-                    stack = f"stack_{agent}_s{s}"
-                    stages.append(Stage(stack, "stack", 2, agent, s, (*selects, train_name(2, top, s))))
-                    stages.append(Stage(whole_game_name(agent, s), "whole_game", 2, agent, s,
-                                        (stack, "c1_eval")))
-            stages.append(Stage(whole_game_name("memento_pnn_score", s), "whole_game", 2, "memento_pnn_score", s,
-                                (pnn, "c1_eval")))
+    for k in range(2, args.contexts + 1) if args.whole_games > 0 else ():
+        stages += whole_game_stages_of(args, k, selects)
+    return stages
+
+
+def whole_game_stages_of(args: Args, k: int, selects: tuple[str, ...]) -> list[Stage]:
+    """Context k's whole games from the real start: each agent's final checkpoint; the stacked controls play the
+    columns of contexts 1..k by the same score switch as Memento-PNN (the learned selector: context 2 only)."""
+    stages = []
+    for s in args.seeds:
+        pnn = train_name(k, "memento_pnn", s)
+        if args.baselines:
+            for agent in ("base_final", "memento", "pnn_normal"):
+                stages.append(Stage(whole_game_name(agent, s, k), "whole_game", k, agent, s, (train_name(k, agent, s),)))
+            for agent, top in STACKED_AGENTS.items():
+                stack = f"stack_{context_prefix(k)}{agent}_s{s}"
+                tops = tuple(train_name(j, top, s) for j in range(2, k + 1))
+                stages.append(Stage(stack, "stack", k, agent, s, (*selects, *tops)))
+                stages.append(Stage(whole_game_name(agent, s, k), "whole_game", k, agent, s, (stack, f"c{k - 1}_eval")))
+        stages.append(Stage(whole_game_name("memento_pnn_score", s, k), "whole_game", k, "memento_pnn_score", s,
+                            (pnn, f"c{k - 1}_eval")))
+        if k == 2:
             stages.append(Stage(f"probe_s{s}", "probe", 2, "memento_pnn_learned", s, (pnn, "c1_eval")))
             stages.append(Stage(whole_game_name("memento_pnn_learned", s), "whole_game", 2, "memento_pnn_learned", s,
                                 (f"probe_s{s}",)))
@@ -467,14 +510,17 @@ class Pipeline:
         best = max(names, key=lambda n: (scores[n], -names.index(n)))
         self.record["selections"][f"c{context}"] = {"rule": "highest train_state.best_score of best.pt, ties to "
                                                             "the earlier seed", "best_scores": scores, "chosen": best,
-                                                    "checkpoint": f"runs/{best}/best.pt"}
+                                                    "checkpoint": f"runs/{best}/latest.pt"}
         return best
 
     def checkpoint_of(self, context: int) -> str:
+        """The checkpoint context+1 starts from: context 1's selected candidate; from context 2 on, the last
+        checkpoint of the chosen Memento-PNN seed (Sec. 4.2.2: "continuing from the last checkpoint of the previous
+        one"), the one its whole games and its buffer come from."""
         best = self.best_of(context)
         if context == 1 and not self.dry_run:
             return self.record["selections"]["c1"]["checkpoint"]
-        return f"runs/{best}/best.pt"
+        return f"runs/{best}/best.pt" if context == 1 else f"runs/{best}/latest.pt"
 
     def context_budget(self) -> str:
         """--total-timesteps of every run of context k >= 2: --context-timesteps, or --context-budget-multiple x the
@@ -509,10 +555,11 @@ class Pipeline:
             picked = [x for i, f in enumerate(given[:-1]) if f in ("--num-envs", "--torch-threads")
                       for x in (f, given[i + 1])]
             return self.with_threads(cmd, shlex.join(picked))
-        if stage.kind == "stack":
-            return [self.python, str(PNN_TOOL), "--stack", self.checkpoint_of(1),
-                    f"runs/{train_name(2, STACKED_AGENTS[stage.agent], stage.seed)}/latest.pt",
-                    "--output", f"whole_games/{stage.agent}_s{stage.seed}.pt"]
+        if stage.kind == "stack":  # C's column, then the control's final column of each context 2..k
+            tops = [f"runs/{train_name(j, STACKED_AGENTS[stage.agent], stage.seed)}/latest.pt"
+                    for j in range(2, stage.context + 1)]
+            return [self.python, str(PNN_TOOL), "--stack", self.checkpoint_of(1), *tops,
+                    "--output", stacked_checkpoint(stage.agent, stage.seed, stage.context)]
         if stage.kind == "probe":
             return self.with_threads([self.python, str(PROBE), "--checkpoint",
                                       f"runs/{train_name(2, 'memento_pnn', stage.seed)}/latest.pt",
@@ -521,17 +568,22 @@ class Pipeline:
         if stage.kind == "whole_game":
             return self.with_threads([self.python, str(EVALUATOR), *self.whole_game_flags(stage),
                                       "--num-episodes", str(a.whole_games), "--seed", str(a.whole_game_seed),
-                                      "--output", whole_game_output(stage.agent, stage.seed)], a.eval_args)
+                                      "--output", whole_game_output(stage.agent, stage.seed, stage.context)],
+                                     a.eval_args)
         cmd = [self.python, str(TRAINER), "--env-id", a.env_id, "--seed", str(stage.seed), "--run-name", stage.name]
         if stage.agent == "base":
             cmd += ["--total-timesteps", str(a.base_timesteps), "--stop-on-plateau"]
         elif stage.agent == "fresh_memento":  # a fresh network on the same Memento env: no checkpoint, no laterals
             cmd += ["--memento-buffer", buffer_path(stage.context - 1), "--total-timesteps", self.context_budget()]
         else:
-            cmd += ["--init-checkpoint", self.checkpoint_of(stage.context - 1),
-                    "--total-timesteps", self.context_budget()]
+            # context 2: every agent starts from C; later, Memento-PNN from its chain, each control from its own run
+            start = (self.checkpoint_of(stage.context - 1) if stage.context == 2 or stage.agent == "memento_pnn"
+                     else f"runs/{train_name(stage.context - 1, stage.agent, stage.seed)}/latest.pt")
+            cmd += ["--init-checkpoint", start, "--total-timesteps", self.context_budget()]
             if stage.agent in ("memento_pnn", "memento"):
                 cmd += ["--memento-buffer", buffer_path(stage.context - 1)]
+            if stage.agent == "memento" and stage.context >= 3:  # Memento-PNN's states, not its own plateaus
+                cmd += ["--allow-foreign-buffer"]
             if stage.agent == "memento":
                 cmd += ["--no-add-column"]
             if stage.agent == "pnn_normal":
@@ -544,16 +596,16 @@ class Pipeline:
 
     def whole_game_flags(self, stage: Stage) -> list[str]:
         """The checkpoint and column policy of one whole-game agent (final checkpoints: latest.pt)."""
-        agent, s = stage.agent, stage.seed
+        agent, s, k = stage.agent, stage.seed, stage.context
         if agent == "base_checkpoint":
             return ["--checkpoint", self.checkpoint_of(1)]
         if agent in ("base_final", "memento"):
-            return ["--checkpoint", f"runs/{train_name(2, agent, s)}/latest.pt"]
-        if agent == "pnn_normal":  # its new column, trained on the normal game
-            return ["--checkpoint", f"runs/{train_name(2, agent, s)}/latest.pt", "--column", "2"]
+            return ["--checkpoint", f"runs/{train_name(k, agent, s)}/latest.pt"]
+        if agent == "pnn_normal":  # its newest column, trained on the normal game
+            return ["--checkpoint", f"runs/{train_name(k, agent, s)}/latest.pt", "--column", str(k)]
         if agent in STACKED_AGENTS:
-            return ["--checkpoint", f"whole_games/{agent}_s{s}.pt", "--policy", "score"]
-        checkpoint = ["--checkpoint", f"runs/{train_name(2, 'memento_pnn', s)}/latest.pt"]
+            return ["--checkpoint", stacked_checkpoint(agent, s, k), "--policy", "score"]
+        checkpoint = ["--checkpoint", f"runs/{train_name(k, 'memento_pnn', s)}/latest.pt"]
         if agent == "memento_pnn_score":
             return [*checkpoint, "--policy", "score"]
         return [*checkpoint, "--policy", "learned", "--selector", f"whole_games/probe_s{s}.pt"]
@@ -562,7 +614,7 @@ class Pipeline:
         paths = [cmd[i + 1] for i, f in enumerate(cmd[:-1]) if f in ("--init-checkpoint", "--memento-buffer",
                                                                       "--checkpoint", "--selector")]
         if "--stack" in cmd:
-            paths += cmd[cmd.index("--stack") + 1:cmd.index("--stack") + 3]
+            paths += cmd[cmd.index("--stack") + 1:cmd.index("--output")]
         if "--run" in cmd:  # a selection reads every checkpoint of the run
             run = self.out / cmd[cmd.index("--run") + 1]
             paths += [str(f.relative_to(self.out)) for f in [run / "best.pt", run / "latest.pt",
@@ -576,11 +628,11 @@ class Pipeline:
         if stage.kind == "select":
             return [selection_path(stage.seed)]
         if stage.kind == "stack":
-            return [f"whole_games/{stage.agent}_s{stage.seed}.pt"]
+            return [stacked_checkpoint(stage.agent, stage.seed, stage.context)]
         if stage.kind == "probe":
             return [f"whole_games/probe_s{stage.seed}.pt"]
         if stage.kind == "whole_game":
-            out = whole_game_output(stage.agent, stage.seed)
+            out = whole_game_output(stage.agent, stage.seed, stage.context)
             return [out, out.replace(".npz", ".summary.json")]
         return [f"runs/{stage.name}/{f}" for f in TRAIN_OUTPUTS]
 
@@ -1020,14 +1072,17 @@ class Pipeline:
     def whole_game_stages(self) -> list[Stage]:
         return [s for s in self.stages if s.kind == "whole_game"]
 
-    def write_whole_games(self) -> Path:
-        """whole_games.json: every whole-game agent's per-game scores by seed, with the checkpoints' sha256 and
-        the seeds that keep the test games apart from the buffer, selection and probe games (report.py reads it)."""
+    def write_whole_games(self, context: int = 2) -> Path:
+        """whole_games.json (context 2; whole_games_c<k>.json for k >= 3): every whole-game agent's per-game scores
+        by seed, with the checkpoints' sha256 and the seeds that keep the test games apart from the buffer, selection
+        and probe games (report.py and replicates.py read it)."""
         from memento_env import MementoBuffer
 
         agents: dict[str, dict] = {}
-        for stage in self.whole_game_stages():
-            prov = MementoBuffer.load(self.out / whole_game_output(stage.agent, stage.seed)).metadata["provenance"]
+        stages = [s for s in self.whole_game_stages() if s.context == context]
+        for stage in stages:
+            out = whole_game_output(stage.agent, stage.seed, stage.context)
+            prov = MementoBuffer.load(self.out / out).metadata["provenance"]
             seed = str(stage.seed if stage.seed is not None else self.best_seed_of_base())
             entry = agents.setdefault(stage.agent, {"seeds": {}, "checkpoints": {}, "column_shares": {},
                                                     "command": {}})
@@ -1043,9 +1098,9 @@ class Pipeline:
                 "probe_game_seeds": self.record["seeds"]["probe_games"], "games_per_seed": self.args.whole_games,
                 "commit": self.code["commit"], "dirty": self.code["dirty"],
                 "stage_commits": sorted({str(self.rec(s.name).get("code", {}).get("commit"))
-                                         for s in self.whole_game_stages()}),
+                                         for s in stages}), "context": context,
                 "base_checkpoint": self.record["selections"].get("c1", {}).get("checkpoint"), "agents": ordered}
-        path = self.out / "whole_games.json"
+        path = self.out / whole_games_json(context)
         write_json_atomic(path, data)
         return path
 
@@ -1093,9 +1148,8 @@ class Pipeline:
             print(f"no base seed plateaued within --base-timesteps {self.args.base_timesteps:,}: the stages after "
                   f"the bases were left out (--require-plateau; exit 3)", flush=True)
             return 3
-        if self.whole_game_stages():
-            path = self.write_whole_games()
-            print(f"  whole games: {path}", flush=True)
+        for k in sorted({s.context for s in self.whole_game_stages()}):
+            print(f"  whole games of context {k}: {self.write_whole_games(k)}", flush=True)
         if self.args.report:
             result = subprocess.run([self.python, str(REPORT), str(self.out)])
             if result.returncode != 0:

@@ -357,59 +357,66 @@ def load_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
-def stack_columns(base: PNN, top: PNN, top_column: int = -1) -> PNN:
-    """A 2-column agent from two separately trained models: column 1 = `base`'s first column, column 2 = `top`'s
-    column `top_column` with its adapters zero (V, alpha and A all 0), so that column 2 computes exactly what it
-    computed alone. The whole-game control "Memento (score)": the base column until the score boundary, then the
-    single-column Memento agent (Fedus et al. 2020), played by the same column selector as Memento-PNN."""
-    if base.arch["kind"] != top.arch["kind"] or base.obs_shape != top.obs_shape or base.num_actions != top.num_actions:
-        raise CheckpointError(f"stack: the models differ (obs_shape {base.obs_shape} vs {top.obs_shape}, actions "
-                              f"{base.num_actions} vs {top.num_actions}), expected two columns of one game")
-    if top_column % top.num_columns != 0:  # a later column reads its earlier ones: alone it is another function
-        raise CheckpointError(f"stack: column {top_column % top.num_columns + 1} of the top model has lateral "
-                              f"adapters, expected a single-column model (the Memento agent)")
+def stack_columns(base: PNN, *tops: PNN) -> PNN:
+    """A (1 + len(tops))-column agent from separately trained models: column 1 = `base`'s first column, column j+1
+    = the single column of tops[j-1] with its adapters zero (V, alpha and A all 0), so that each computes exactly
+    what it computed alone. The whole-game controls "Memento (score)" and "fresh Memento (score)": the base column
+    until the first score boundary, then each context's single-column agent, played by Memento-PNN's column selector."""
     stacked = PNN(base.obs_shape, base.num_actions, 0, base.arch["alpha_init"], tuple(base.arch["mlp_hidden"]))
     stacked.arch.update(conv_layers=base.arch["conv_layers"], input_scale=base.arch["input_scale"])
     stacked.add_column(alpha_init=base.column_alpha_inits[0])
     stacked.columns[0].load_state_dict(base.columns[0].state_dict())
-    stacked.add_column(alpha_init=0.0)
-    source = top.columns[top_column]
-    with torch.no_grad():
-        for block, own in zip([*stacked.columns[1].blocks, stacked.columns[1].policy_head,
-                               stacked.columns[1].value_head],
-                              [*source.blocks, source.policy_head, source.value_head]):
-            block.W.load_state_dict(own.W.state_dict())
-            for part in [*block.V, *([block.A] if block.A is not None else [])]:
-                for param in part.parameters():
-                    param.zero_()
-            if block.alpha is not None:
-                block.alpha.zero_()
+    for top in tops:
+        if (base.arch["kind"] != top.arch["kind"] or base.obs_shape != top.obs_shape
+                or base.num_actions != top.num_actions):
+            raise CheckpointError(f"stack: the models differ (obs_shape {base.obs_shape} vs {top.obs_shape}, actions "
+                                  f"{base.num_actions} vs {top.num_actions}), expected columns of one game")
+        if top.num_columns != 1:  # a later column reads its earlier ones: alone it is another function
+            raise CheckpointError(f"stack: column {top.num_columns} of the top model has lateral adapters, expected a "
+                                  f"single-column model (the Memento agent)")
+        stacked.add_column(alpha_init=0.0)
+        source, column = top.columns[0], stacked.columns[-1]
+        with torch.no_grad():
+            for block, own in zip([*column.blocks, column.policy_head, column.value_head],
+                                  [*source.blocks, source.policy_head, source.value_head]):
+                block.W.load_state_dict(own.W.state_dict())
+                for part in [*block.V, *([block.A] if block.A is not None else [])]:
+                    for param in part.parameters():
+                        param.zero_()
+                if block.alpha is not None:
+                    block.alpha.zero_()
     return stacked
 
 
-def stack_checkpoints(base_path: str | Path, top_path: str | Path, output: str | Path) -> dict:
-    """Write stack_columns(base, top) as a checkpoint. Its lineage (mode "stacked") names the buffer the top model
-    was trained on as column 2's buffer (what --policy score reads its boundary from) and both sources' sha256."""
+def stack_checkpoints(base_path: str | Path, top_paths: str | Path | list, output: str | Path) -> dict:
+    """Write stack_columns(base, *tops) as a checkpoint. Its lineage (mode "stacked", one level per top, the last
+    top outermost) names the buffer each top model was trained on as its column's buffer (what --policy score reads
+    the boundaries from) and every source's sha256."""
     import hashlib
 
     def sha256(path) -> str:
         return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
-    base_ckpt, top_ckpt = load_checkpoint(base_path), load_checkpoint(top_path)
-    if (base_ckpt.get("env") or {}).get("env_id") != (top_ckpt.get("env") or {}).get("env_id"):
-        raise CheckpointError(f"{top_path}: field 'env.env_id' is {(top_ckpt.get('env') or {}).get('env_id')}, "
-                              f"expected {(base_ckpt.get('env') or {}).get('env_id')} (the game of {base_path})")
-    top_lineage = top_ckpt.get("lineage") or {}
-    if not top_lineage.get("memento_buffer_sha256"):
-        raise CheckpointError(f"{top_path}: field 'lineage.memento_buffer_sha256' is missing, expected a model "
-                              f"trained on a Memento buffer (its states define column 2's context)")
-    model = stack_columns(PNN.from_checkpoint(base_ckpt), PNN.from_checkpoint(top_ckpt))
-    lineage = {"mode": "stacked", "adapters": "zero", "parent_checkpoint": str(base_path),
-               "parent_checkpoint_sha256": sha256(base_path), "top_checkpoint": str(top_path),
-               "top_checkpoint_sha256": sha256(top_path), "memento_buffer": top_lineage.get("memento_buffer"),
-               "memento_buffer_sha256": top_lineage.get("memento_buffer_sha256"),
-               "parent_lineage": base_ckpt.get("lineage"), "top_lineage": top_lineage}
-    save_checkpoint(output, model, env=base_ckpt["env"], column=2, mode="stacked", lineage=lineage)
+    top_paths = [top_paths] if isinstance(top_paths, (str, Path)) else list(top_paths)
+    base_ckpt = load_checkpoint(base_path)
+    lineage, tops = base_ckpt.get("lineage"), []
+    for top_path in top_paths:
+        top_ckpt = load_checkpoint(top_path)
+        if (base_ckpt.get("env") or {}).get("env_id") != (top_ckpt.get("env") or {}).get("env_id"):
+            raise CheckpointError(f"{top_path}: field 'env.env_id' is {(top_ckpt.get('env') or {}).get('env_id')}, "
+                                  f"expected {(base_ckpt.get('env') or {}).get('env_id')} (the game of {base_path})")
+        top_lineage = top_ckpt.get("lineage") or {}
+        if not top_lineage.get("memento_buffer_sha256"):
+            raise CheckpointError(f"{top_path}: field 'lineage.memento_buffer_sha256' is missing, expected a model "
+                                  f"trained on a Memento buffer (its states define its column's context)")
+        tops.append(PNN.from_checkpoint(top_ckpt))
+        lineage = {"mode": "stacked", "adapters": "zero", "parent_checkpoint": str(base_path),
+                   "parent_checkpoint_sha256": sha256(base_path), "top_checkpoint": str(top_path),
+                   "top_checkpoint_sha256": sha256(top_path), "memento_buffer": top_lineage.get("memento_buffer"),
+                   "memento_buffer_sha256": top_lineage.get("memento_buffer_sha256"),
+                   "parent_lineage": lineage, "top_lineage": top_lineage}
+    model = stack_columns(PNN.from_checkpoint(base_ckpt), *tops)
+    save_checkpoint(output, model, env=base_ckpt["env"], column=model.num_columns, mode="stacked", lineage=lineage)
     return lineage
 
 
@@ -465,8 +472,8 @@ def summary(model: PNN) -> str:
 
 @dataclass
 class SummaryArgs:
-    """Print a PNN's layers and parameter counts (thesis Appendix A, Table 4.3), or stack two checkpoints into the
-    2-column "Memento (score)" agent (--stack BASE.pt MEMENTO.pt --output OUT.pt)."""
+    """Print a PNN's layers and parameter counts (thesis Appendix A, Table 4.3), or stack checkpoints into the
+    "Memento (score)" agent (--stack BASE.pt MEMENTO_C2.pt [MEMENTO_C3.pt ...] --output OUT.pt)."""
     num_actions: int = 9
     """number of actions of the game (9 for Asterix / WizardOfWor as in Table 4.3)"""
     columns: int = 1
@@ -476,8 +483,8 @@ class SummaryArgs:
     alpha_init: float = 0.01
     """initial value of every adapter scalar alpha (Table 4.1)"""
     stack: tuple[str, ...] = ()
-    """BASE.pt TOP.pt: write a 2-column checkpoint, column 1 = BASE's column 1, column 2 = TOP's last column with
-    zero adapters (the whole-game control "Memento (score)"); needs --output"""
+    """BASE.pt TOP.pt [TOP.pt ...]: write a checkpoint with column 1 = BASE's column 1, column j+1 = the j-th TOP's
+    single column with zero adapters (the whole-game control "Memento (score)"); needs --output"""
     output: str | None = None
     """where --stack writes its checkpoint (.pt)"""
 
@@ -489,12 +496,13 @@ if __name__ == "__main__":
 
     args = tyro.cli(SummaryArgs, description=SummaryArgs.__doc__)
     if args.stack:
-        if len(args.stack) != 2 or not args.output:
-            sys.exit("error: --stack needs two checkpoints (BASE.pt TOP.pt) and --output OUT.pt")
+        if len(args.stack) < 2 or not args.output:
+            sys.exit("error: --stack needs two or more checkpoints (BASE.pt TOP.pt [TOP.pt ...]) and --output OUT.pt")
         try:
-            stack_checkpoints(args.stack[0], args.stack[1], args.output)
+            stack_checkpoints(args.stack[0], args.stack[1:], args.output)
         except (CheckpointError, OSError) as e:
             sys.exit(f"error: {' '.join(str(e).split())}")
-        print(f"stacked {args.stack[0]} (column 1) and {args.stack[1]} (column 2, zero adapters) -> {args.output}")
+        print(f"stacked {args.stack[0]} (column 1) and " + ", ".join(
+            f"{t} (column {j})" for j, t in enumerate(args.stack[1:], start=2)) + f", zero adapters -> {args.output}")
     else:
         print(summary(PNN(args.obs_shape, args.num_actions, args.columns, args.alpha_init)))

@@ -2,13 +2,15 @@
 
     python replicates.py runs/breakout_replicates                       # writes into the folder
     python replicates.py runs/breakout_replicates --out results/minatar/breakout
+    python replicates.py runs/breakout_replicates --context 3           # K = 3: replicates_c3.md/.json/.png
 
 A replicate is one base seed: its run to a plateau, its checkpoint (chosen by independent selection games), its
 stage-2 buffer, and every compared agent trained once from them. Every agent of every replicate plays the same
 whole games (one whole-game seed, game j from the same start and random stream), so the scores form one
 (replicates x games) matrix per agent and the statistics resample replicates and game indices together, the same
 indices for every agent (stats.py, shared_games). Reads <folder>/replicates_sweep.json and each replicate's pipeline.json,
-whole_games.json and run folders; writes into --out:
+whole_games.json (--context 3: whole_games_c3.json, and context 2's Memento-PNN as memento_pnn_score_c2, the
+agent one column fewer) and run folders; writes into --out (--context 3: replicates_c3.*):
   replicates.md      the bases (plateau, checkpoint, budget), the agents, the paired differences and the verdict
   replicates.json    every number of the tables, with the commit(s) and seeds they come from
   replicates.png     per agent: mean with its 95% CI and each replicate's mean; the ECDF of the game scores
@@ -37,6 +39,27 @@ PAIRS = (("memento_pnn_score", "base_final"), ("memento_pnn_score", "memento_sco
 WHAT_IT_TESTS = {"base_final": "more training on the normal game", "memento_score": "the Memento agent, same switch",
                  "pnn_normal": "a new column on the normal game", "fresh_memento_score": "what the laterals buy",
                  "base_checkpoint": "the checkpoint itself"}
+
+
+def previous_pnn(context: int) -> str:
+    """Context k-1's Memento-PNN in context k's tables: the same chain one column fewer."""
+    return f"memento_pnn_score_c{context - 1}"
+
+
+def agents_of(context: int) -> tuple[str, ...]:
+    return AGENTS if context == 2 else (*AGENTS, previous_pnn(context))
+
+
+def pairs_of(context: int) -> tuple[tuple[str, str], ...]:
+    return PAIRS if context == 2 else (*PAIRS, ("memento_pnn_score", previous_pnn(context)))
+
+
+def whole_games_file(context: int) -> str:
+    return "whole_games.json" if context == 2 else f"whole_games_c{context}.json"
+
+
+def output_stem(context: int) -> str:
+    return "replicates" if context == 2 else f"replicates_c{context}"
 CURVE_POINTS = 50
 
 
@@ -50,6 +73,8 @@ class Args:
     """resamples of every bootstrap CI"""
     bootstrap_seed: int = stats.BOOTSTRAP_SEED
     """seed of the bootstrap"""
+    context: int = 2
+    """the context whose agents to compare (pipeline.py --contexts K >= this): 2 = Table 4.4, 3 = Table 4.5"""
 
 
 class ReportError(ValueError):
@@ -66,8 +91,8 @@ def read_json(path: Path, what: str) -> dict:
 
 
 # ----- reading the replicates ---------------------------------------------------------------------------------------
-def read_replicates(folder: Path) -> list[dict]:
-    """Per replicate (base seed): its folder, status, plateau, checkpoint, budget and whole-game scores."""
+def read_replicates(folder: Path, context: int = 2) -> list[dict]:
+    """Per replicate (base seed): its folder, status, plateau, checkpoint, budget and context's whole-game scores."""
     sweep = read_json(folder / "replicates_sweep.json", "the record of pipeline.py --replicates")
     if not isinstance(sweep.get("games"), dict) or not sweep["games"]:
         raise ReportError(f"{folder / 'replicates_sweep.json'}: field 'games' is missing or empty, expected one "
@@ -85,10 +110,11 @@ def read_replicates(folder: Path) -> list[dict]:
              "commits": sorted({str(s.get("code", {}).get("commit"))[:12] for s in record["stages"].values()
                                 if s.get("status") == "done"}),
              "budget": None, "scores": {}, "shares": {}, "args": record.get("args", {})}
-        train = next((s for n, s in record["stages"].items() if n.startswith("c2_") and s.get("argv")), None)
+        train = next((s for n, s in record["stages"].items() if n.startswith(f"c{context}_") and s.get("argv")),
+                     None)
         if train is not None and "--total-timesteps" in train["argv"]:
             r["budget"] = int(train["argv"][train["argv"].index("--total-timesteps") + 1])
-        games = sub / "whole_games.json"
+        games = sub / whole_games_file(context)
         if r["status"] == "done" and games.is_file():
             data = read_json(games, "whole-game scores")
             r["whole_game_seed"], r["games_per_seed"] = data.get("eval_seed"), data.get("games_per_seed")
@@ -96,16 +122,26 @@ def read_replicates(folder: Path) -> list[dict]:
                 r["scores"][agent] = np.asarray(a["seeds"][str(seed)], float)
                 if (a.get("column_shares") or {}).get(str(seed)):  # agent steps per column, switching agents only
                     r["shares"][agent] = a["column_shares"][str(seed)]
+            before = sub / whole_games_file(context - 1)
+            if context >= 3 and before.is_file():
+                earlier = read_json(before, "whole-game scores")
+                if earlier.get("eval_seed") != data.get("eval_seed"):
+                    raise ReportError(f"{before}: field 'eval_seed' is {earlier.get('eval_seed')}, expected "
+                                      f"{data.get('eval_seed')} (the games of {games})")
+                a = earlier["agents"]["memento_pnn_score"]
+                r["scores"][previous_pnn(context)] = np.asarray(a["seeds"][str(seed)], float)
+                if (a.get("column_shares") or {}).get(str(seed)):
+                    r["shares"][previous_pnn(context)] = a["column_shares"][str(seed)]
         replicates.append(r)
     return replicates
 
 
-def score_matrices(replicates: list[dict]) -> tuple[dict[str, np.ndarray], list[int]]:
+def score_matrices(replicates: list[dict], context: int = 2) -> tuple[dict[str, np.ndarray], list[int]]:
     """(replicates x games) per agent, over the replicates that played every agent's games (the same count)."""
     complete = [r for r in replicates if r["scores"]]
     if not complete:
         return {}, []
-    agents = [a for a in AGENTS if all(a in r["scores"] for r in complete)]
+    agents = [a for a in agents_of(context) if all(a in r["scores"] for r in complete)]
     sizes = {r["scores"][a].size for r in complete for a in agents}
     if len(sizes) != 1:
         raise ReportError(f"whole games: replicates played {sorted(sizes)} games per agent, expected one count "
@@ -134,9 +170,9 @@ def agent_table(matrices: dict[str, np.ndarray], resamples: int, seed: int, repl
     return table
 
 
-def pair_table(matrices: dict[str, np.ndarray], resamples: int, seed: int) -> dict:
+def pair_table(matrices: dict[str, np.ndarray], resamples: int, seed: int, context: int = 2) -> dict:
     table = {}
-    for x, y in PAIRS:
+    for x, y in pairs_of(context):
         if x not in matrices or y not in matrices:
             continue
         d = stats.paired_difference(matrices[x], matrices[y], stats.mean, resamples, seed)
@@ -203,7 +239,8 @@ def markdown(result: dict) -> str:
     reps, agents, pairs = result["replicates"], result["agents"], result["pairs"]
     kept = [r for r in reps if r["status"] == "done"]
     n = len(result["replicate_seeds"])
-    md = [f"# {result['env_id']}: bases as replicates\n",
+    context = result.get("context", 2)
+    md = [f"# {result['env_id']}: bases as replicates, context {context} ({context} PNN columns)\n",
           f"{len(reps)} base seeds, {len(kept)} plateaued and completed, {n} in the statistics "
           f"({', '.join(map(str, result['replicate_seeds'])) or 'none'}). Commits: {', '.join(result['commits'])}.\n",
           "## The bases\n",
@@ -245,7 +282,8 @@ def markdown(result: dict) -> str:
            "| X − Y | what Y tests | difference [95% CI] | t-interval | P(X > Y) per game | P(X > Y) per run "
            "(rliable) | verdict |", "|---|---|---|---|---|---|---|"]
     for p in pairs.values():
-        md.append(f"| {p['x']} − {p['y']} | {WHAT_IT_TESTS.get(p['y'], '')} | {ci(p['difference'])} | "
+        what = WHAT_IT_TESTS.get(p["y"], "what the newest column adds" if p["y"].startswith("memento_pnn") else "")
+        md.append(f"| {p['x']} − {p['y']} | {what} | {ci(p['difference'])} | "
                   f"{ci(p['t_interval'])} | {ci(p['p_per_game'], 3)} | {ci(p['p_per_run'], 3)} | {p['verdict']} |")
     return "\n".join(md) + "\n"
 
@@ -268,7 +306,7 @@ def plot(path: Path, result: dict, matrices: dict[str, np.ndarray]) -> None:
         right.step(scores, np.arange(1, scores.size + 1) / scores.size, where="post", label=agent)
     left.set_yticks(range(len(agents)), agents[::-1])
     left.set_xlabel("mean game score (95% CI; red ticks: replicate means)")
-    left.set_title(f"{result['env_id']}: {len(result['replicate_seeds'])} bases", fontsize=10)
+    left.set_title(f"{result['env_id']}, context {result.get('context', 2)}: {len(result['replicate_seeds'])} bases", fontsize=10)
     right.set_xlabel("game score")
     right.set_ylabel("fraction of games <= score")
     right.set_title("ECDF of all games (replicates pooled)", fontsize=10)
@@ -282,22 +320,25 @@ def report(args: Args) -> dict:
     folder = Path(args.folder)
     out = Path(args.out) if args.out else folder
     out.mkdir(parents=True, exist_ok=True)
-    replicates = read_replicates(folder)
-    matrices, seeds = score_matrices(replicates)
+    if args.context < 2:
+        raise ReportError(f"--context {args.context}: expected >= 2 (context 1 has no compared agents)")
+    replicates = read_replicates(folder, args.context)
+    matrices, seeds = score_matrices(replicates, args.context)
     env_id = next((r["args"].get("env_id") for r in replicates if r["args"]), "?")
-    result = {"env_id": env_id, "replicate_seeds": seeds,
+    result = {"env_id": env_id, "context": args.context, "replicate_seeds": seeds,
               "whole_game_seed": next((r.get("whole_game_seed") for r in replicates if r["scores"]), None),
               "commits": sorted({c for r in replicates for c in r["commits"]}),
               "bootstrap": {"resamples": args.bootstrap_resamples, "seed": args.bootstrap_seed,
                             "confidence": stats.CONFIDENCE},
               "replicates": [{k: v for k, v in r.items() if k not in ("scores", "shares", "args")} for r in replicates],
               "agents": agent_table(matrices, args.bootstrap_resamples, args.bootstrap_seed, replicates),
-              "pairs": pair_table(matrices, args.bootstrap_resamples, args.bootstrap_seed)}
+              "pairs": pair_table(matrices, args.bootstrap_resamples, args.bootstrap_seed, args.context)}
     result["curves"] = write_curves(folder, out, replicates)
-    (out / "replicates.json").write_text(json.dumps(result, indent=1) + "\n")
-    (out / "replicates.md").write_text(markdown(result))
+    stem = output_stem(args.context)
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=1) + "\n")
+    (out / f"{stem}.md").write_text(markdown(result))
     if matrices:
-        plot(out / "replicates.png", result, matrices)
+        plot(out / f"{stem}.png", result, matrices)
     return result
 
 
@@ -308,8 +349,8 @@ def main(argv: list[str] | None = None) -> int:
     except ReportError as e:
         raise SystemExit(f"error: {' '.join(str(e).split())}") from None
     out = Path(args.out or args.folder)
-    print(f"{result['env_id']}: {len(result['replicate_seeds'])} replicates in the statistics; "
-          f"{out / 'replicates.md'}")
+    print(f"{result['env_id']}, context {args.context}: {len(result['replicate_seeds'])} replicates in the "
+          f"statistics; {out / (output_stem(args.context) + '.md')}")
     for p in result["pairs"].values():
         print(f"  {p['x']} - {p['y']}: {ci(p['difference'])} (t {ci(p['t_interval'])}): {p['verdict']}")
     return 0

@@ -155,6 +155,7 @@ class Run:
     smoothed: np.ndarray  # (n, 2): global_step, smoothed game score
     offset: float = 0.0  # x of this run's step 0 on the chain's axis
     offset_known: bool = True
+    root_sha256: str | None = None  # the first checkpoint of its lineage (context 2's start, C): its chain's key
 
     @property
     def shas(self) -> dict[str, str]:
@@ -244,7 +245,10 @@ def read_run(run_dir: Path, hint: str | None = None, name: str | None = None) ->
         raise ReportError(f"{run_dir}: field 'mode' is {mode!r}, expected one of {', '.join(AGENT_OF_MODE)}")
     agent = AGENT_OF_MODE[mode]
     # context: a new column starts one; the single-column agents train on the next context with the old column
-    context = column + (agent in ("base_final", "memento"))
+    context, root = column + (agent in ("base_final", "memento")), parent_sha
+    ancestors = lineage_ancestors(lineage) if ckpt is not None else []
+    if ancestors:  # each stage one context on: a control that goes on from its own run of the context before, too
+        context, root = len(ancestors) + 1, ancestors[-1]
     episodes, smoothed, last = read_metrics(run_dir / "metrics.jsonl")
     if ckpt is not None:
         state, a = ckpt.get("train_state", {}), ckpt.get("args", args)
@@ -261,7 +265,17 @@ def read_run(run_dir: Path, hint: str | None = None, name: str | None = None) ->
                column=column, context=context, parent_sha256=parent_sha, parent_path=parent_path, checkpoints=files,
                best_step=None if best is None else files["best.pt"].step,
                best_score=None if best is None else files["best.pt"].score,
-               last_step=last, finished=finished, progress=progress, episodes=episodes, smoothed=smoothed)
+               last_step=last, finished=finished, progress=progress, episodes=episodes, smoothed=smoothed,
+               root_sha256=root)
+
+
+def lineage_ancestors(lineage: dict) -> list[str]:
+    """The sha256 of each checkpoint a run's lineage started from, its parent first."""
+    shas = []
+    while isinstance(lineage, dict) and lineage.get("parent_checkpoint_sha256"):
+        shas.append(lineage["parent_checkpoint_sha256"])
+        lineage = lineage.get("parent_lineage")
+    return shas
 
 
 def read_pipeline(p: Path, source: Source) -> None:
@@ -445,11 +459,13 @@ def place(runs: list[Run]) -> tuple[list[Group], dict[str, tuple[Run, str]]]:
     by_sha = {sha: (r, n) for r in runs for n, sha in r.shas.items()}
     find_other_parents(runs, by_sha)
     groups: dict[tuple, Group] = {}
-    for r in runs:
+    # Memento-PNN first: a group's start checkpoint is its Memento-PNN's parent (from context 3 on, each control
+    # goes on from its own run; a group holds the agents of one context that descend from one checkpoint C)
+    for r in sorted(runs, key=lambda r: r.agent != "memento_pnn"):
         if r.parent_sha256 is None:
             continue
         parent, fname = by_sha.get(r.parent_sha256, (None, None))
-        key = (r.env_id, r.context, r.parent_sha256)
+        key = (r.env_id, r.context, r.root_sha256 if r.context >= 3 else r.parent_sha256)
         g = groups.setdefault(key, Group(r.env_id, r.context, r.parent_sha256, parent, fname, defaultdict(list)))
         g.agents[r.agent].append(r)
 

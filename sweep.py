@@ -200,9 +200,13 @@ def run_pipelines(args: pipeline.Args, out: Path, folders: dict[str, Path], comm
               flush=True)
         return 1
     if args.report:
-        result = subprocess.run([sys.executable, str(report_script), str(out)])
-        if result.returncode != 0:
-            print("warning: report.py failed", file=sys.stderr, flush=True)
+        # replicates.py reports one context at a time: each of 2..K (report.py reads every context at once)
+        contexts = range(2, args.contexts + 1) if record_name == "replicates_sweep.json" and args.contexts > 2 else [2]
+        for k in contexts:
+            result = subprocess.run([sys.executable, str(report_script), str(out),
+                                     *(["--context", str(k)] if k > 2 else [])])
+            if result.returncode != 0:
+                print(f"warning: {report_script.name} failed", file=sys.stderr, flush=True)
     return 0
 
 

@@ -87,8 +87,9 @@ def test_sigint_stops_the_pipeline_and_a_rerun_resumes_without_repeating_stages(
 
     assert r["second"].returncode == 0, r["second"].stdout[-3000:] + r["second"].stderr[-2000:]
     second = r["after_second"]["stages"]
-    # 2 base seeds and their selections, c1_eval, 2 x (5 agents + eval), whole games: base checkpoint + 10 stages
-    assert len(second) == 2 + 2 + 1 + 2 * (5 + 1) + 1 + 10 and all(s["status"] == "done" for s in second.values())
+    # 2 base seeds and their selections, c1_eval, 2 x (5 agents + eval), whole games: base checkpoint + 10 stages of
+    # context 2 + 8 of context 3 (no learned selector)
+    assert len(second) == 2 + 2 + 1 + 2 * (5 + 1) + 1 + 10 + 8 and all(s["status"] == "done" for s in second.values())
     for name, s in second.items():
         if name in interrupted:
             # a run stopped after its first update resumes; one stopped before it had any checkpoint restarts
@@ -150,14 +151,20 @@ def test_every_checkpoint_and_buffer_lineage_agrees_with_pipeline_json(interrupt
             assert prov["seed"] == (1 if s["kind"] == "eval" else 1000)  # test games apart from buffer games
             if s["kind"] == "eval" and s["context"] >= 2:  # Sec. 4.2.2: column k evaluated from buffer k-1's states
                 assert prov["source_buffer_sha256"] == recorded[f"buffers/c{s['context'] - 1}_buffer.npz"]
-    # the compared agents of a context share one start checkpoint: context 2's by the selection games, later the
-    # best seed's best.pt of the context before
+    # the compared agents of context 2 share one start checkpoint, chosen by the selection games; in context 3
+    # Memento-PNN goes on from the chosen seed's latest.pt, each control from its own context-2 run's latest.pt
     for k in (2, 3):
         agents = ("memento_pnn", "memento", "base_final", "pnn_normal")
-        starts = {stages[f"c{k}_{a}_s1"]["argv"][stages[f"c{k}_{a}_s1"]["argv"].index("--init-checkpoint") + 1]
+        starts = {a: stages[f"c{k}_{a}_s1"]["argv"][stages[f"c{k}_{a}_s1"]["argv"].index("--init-checkpoint") + 1]
                   for a in agents}
         chosen = record["selections"][f"c{k - 1}"]["chosen"]
-        assert starts == {record["selections"][f"c{k - 1}"]["checkpoint"]}
+        if k == 3:
+            assert starts == {"memento_pnn": record["selections"]["c2"]["checkpoint"],
+                              **{a: f"runs/c2_{a}_s1/latest.pt" for a in agents[1:]}}
+            assert load_checkpoint(out / "runs/c3_memento_s1/latest.pt")["lineage"]["foreign_buffer"] is True
+        starts = set(starts.values())
+        if k == 2:
+            assert starts == {record["selections"]["c1"]["checkpoint"]}
         if k == 2:
             selected = record["selections"]["c1"]["selected"]
             assert selected[chosen]["mean"] == max(v["mean"] for v in selected.values())
@@ -166,7 +173,7 @@ def test_every_checkpoint_and_buffer_lineage_agrees_with_pipeline_json(interrupt
             assert selection["chosen_mean"] == max(c["mean"] for c in selection["candidates"])
             assert all(len(c["scores"]) == 2 for c in selection["candidates"])
             continue
-        assert starts == {f"runs/{chosen}/best.pt"}
+        assert record["selections"]["c2"]["checkpoint"] == f"runs/{chosen}/latest.pt"
         scores = record["selections"][f"c{k - 1}"]["best_scores"]
         assert scores[chosen] == max(scores.values())
         assert scores[chosen] == load_checkpoint(out / "runs" / chosen / "best.pt")["train_state"]["best_score"]
@@ -232,8 +239,9 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
     assert result.returncode == 0, result.stderr
     assert not out.exists()  # nothing written
     commands = parse_dry_run(result.stdout)
-    # base seeds, selections, c1_eval, 2 contexts x (5 agents x 2 seeds + eval), whole games: 1 + 2 x 10
-    assert len(commands) == 2 + 2 + 1 + 2 * (5 * 2 + 1) + 1 + 2 * 10
+    # base seeds, selections, c1_eval, 2 contexts x (5 agents x 2 seeds + eval), whole games: 1 + 2 x 10 of
+    # context 2 and 2 x 8 of context 3
+    assert len(commands) == 2 + 2 + 1 + 2 * (5 * 2 + 1) + 1 + 2 * 10 + 2 * 8
     assert {cwd for cwd, _ in commands.values()} == {str(out)}
     assert "assume the first seed" in result.stdout
 
@@ -254,12 +262,19 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
                 assert f["--output"].startswith("whole_games/")
             if name.startswith("wg_memento_pnn_"):
                 assert f["--checkpoint"] == f"runs/c2_memento_pnn_s{name[-1]}/latest.pt"
+            if name.startswith("wg_c3_"):  # context 3's agents: their c3 runs, or stacks of columns 1..3
+                assert f["--output"].startswith("whole_games/c3_")
+                assert ("c3_" in f["--checkpoint"]) and f.get("--column") in (None, "3")
+            if name.startswith("stack_c3_"):
+                tops = cmd[cmd.index("--stack") + 2:cmd.index("--output")]
+                top = "memento" if "_memento_score_" in name and "fresh" not in name else "fresh_memento"
+                assert tops == [f"runs/c{j}_{top}_s{name[-1]}/latest.pt" for j in (2, 3)], cmd
             continue
         if "_eval" in name:
             assert cmd[1] == str(ROOT / "evaluate_memento_buffer.py") and cmd[-2:] == ["--num-envs", "16"]
             k = int(name[1])
             assert f["--output"] == f"buffers/c{k}_buffer.npz" and f["--num-episodes"] == "9" and f["--seed"] == "1"
-            chain = "runs/c1_base_s3/best.pt" if k == 1 else f"runs/c{k}_memento_pnn_s1/best.pt"
+            chain = "runs/c1_base_s3/best.pt" if k == 1 else f"runs/c{k}_memento_pnn_s1/latest.pt"
             assert f["--checkpoint"] == chain  # dry run: the first seed stands in for the best one
             assert f.get("--memento-buffer") == (None if k == 1 else f"buffers/c{k - 1}_buffer.npz")
             continue
@@ -274,7 +289,9 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
         if agent == "fresh_memento":  # the no-laterals control: the same buffer, no checkpoint
             assert "--init-checkpoint" not in f and f["--memento-buffer"] == f"buffers/c{k - 1}_buffer.npz"
             continue
-        assert f["--init-checkpoint"] == ("runs/c1_base_s3/best.pt" if k == 2 else "runs/c2_memento_pnn_s1/best.pt")
+        assert f["--init-checkpoint"] == ("runs/c1_base_s3/best.pt" if k == 2 else "runs/c2_memento_pnn_s1/latest.pt"
+                                          if agent == "memento_pnn" else f"runs/c2_{agent}_s{f['--seed']}/latest.pt")
+        assert ("--allow-foreign-buffer" in f) == (k == 3 and agent == "memento")
         assert f.get("--memento-buffer") == (None if agent in ("base_final", "pnn_normal")
                                              else f"buffers/c{k - 1}_buffer.npz")
         assert ("--no-add-column" in f) == (agent == "memento")
@@ -298,6 +315,17 @@ def test_whole_games_json_holds_every_agent_on_disjoint_seeds_with_the_code(inte
     for agent in ("memento_score", "memento_pnn_score", "memento_pnn_learned"):
         shares = data["agents"][agent]["column_shares"]["1"]
         assert len(shares) == 2 and abs(sum(shares) - 1) < 1e-9
+    # context 3: the same games; Memento-PNN and the stacks play 3 columns by the same score switch
+    data3 = json.loads((out / "whole_games_c3.json").read_text())
+    assert data3["context"] == 3 and data3["eval_seed"] == 1000
+    assert list(data3["agents"]) == [a for a in pipeline.WHOLE_GAME_AGENTS
+                                     if a not in ("base_checkpoint", "memento_pnn_learned")]
+    for agent in ("memento_score", "fresh_memento_score", "memento_pnn_score"):
+        stage = record["stages"][f"wg_c3_{agent}_s1"]
+        prov = MementoBuffer.load(out / f"whole_games/c3_{agent}_s1.npz").metadata["provenance"]
+        assert len(data3["agents"][agent]["column_shares"]["1"]) == 3
+        assert [b["sha256"] for b in prov["context_buffers"]] == [
+            record["stages"][f"c{k}_eval"]["outputs"][f"buffers/c{k}_buffer.npz"] for k in (1, 2)], stage["argv"]
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     assert record["code"]["commit"] == data["commit"] == head and isinstance(record["code"]["dirty"], bool)
     assert record["code"]["scripts"]["pipeline.py"] == sha256_file(ROOT / "pipeline.py")

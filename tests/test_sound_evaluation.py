@@ -141,6 +141,11 @@ def test_stacked_memento_score_agent_plays_each_source_column_exactly(tmp_path):
         assert torch.equal(stacked(obs, 0)[0], base(obs, 0)[0])
         assert torch.equal(stacked(obs, 1)[0], memento(obs, 0)[0])  # zero adapters: column 2 as it was alone
         assert torch.equal(stacked(obs, 1)[1], memento(obs, 0)[1])
+    later = PNN((10, 10, 10), 6, 1, seed=4)  # K = 3: a third context's single-column agent on top
+    three = stack_columns(base, memento, later)
+    with torch.no_grad():
+        assert three.num_columns == 3 and torch.equal(three(obs, 2)[0], later(obs, 0)[0])
+        assert torch.equal(three(obs, 1)[0], memento(obs, 0)[0]) and torch.equal(three(obs, 0)[0], base(obs, 0)[0])
     two = PNN((10, 10, 10), 6, 2, seed=3)
     with pytest.raises(CheckpointError, match="lateral adapters"):
         stack_columns(base, two)

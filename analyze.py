@@ -49,25 +49,24 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 import torch
 import tyro
 
+import cli
 import column_selector as cs
-from memento_env import MementoBuffer, atomic_write, env_info_for, make_vector_env, sha256_file
-from pnn import PNN, CheckpointError, load_checkpoint
+from analysis_games import (Agent, AnalysisError, FixedColumn, bootstrap_ci, estimate, find_agents, fmt_ci, play_games,
+                            save_figure)
+from memento_env import MementoBuffer, atomic_write
+from pnn import PNN, CheckpointError
+from transfer_analysis import plot_alphas, plot_transfer, reading_transfer, transfer_md, transfer_study
 
 ROOT = Path(__file__).resolve().parent
 FORMAT = "memento-pnn analysis v1"
 BLUE, RED = "#1f77b4", "#d62728"
 METHOD_NAMES = {"umap": "UMAP", "tsne": "t-SNE"}  # Fig. 4.5: the first class of a pairing blue, the second red
-NEW_COLUMN_MODES = ("memento_pnn", "pnn_normal")  # trainer modes whose checkpoint's last column reads earlier ones
-
-
-class AnalysisError(ValueError):
-    """Bad input to the analysis (one line naming the file or flag and what was expected)."""
 
 
 @dataclass
@@ -75,12 +74,11 @@ class Args:
     paths: tyro.conf.Positional[tuple[str, ...]] = ()
     """a pipeline.py folder (with pipeline.json and runs/), or run folders of ppo_pnn_memento.py"""
     out: str | None = None
-    """where to write (default: <pipeline folder>/analysis, or <the run folders' common parent>/analysis)"""
+    """where to write"""
     checkpoint_file: Literal["latest.pt", "best.pt"] = "latest.pt"
     """which checkpoint of each run is analysed (latest.pt: the trained agent at the end of its run)"""
     embedding_run: str | None = None
-    """the Memento-PNN run whose observations are embedded (default: the pipeline's chosen seed of the lowest
-    context, else the first run found)"""
+    """the Memento-PNN run whose observations are embedded"""
     parts: tuple[Literal["observations", "transfer"], ...] = ("observations", "transfer")
     """which analyses to run"""
     seed: int = 1
@@ -150,235 +148,6 @@ def require(module: str, package: str, what: str):
     except ImportError:
         raise AnalysisError(f"{package} is not installed (needed for {what}): .venv/bin/pip install -r "
                             f"requirements.txt") from None
-
-
-# ----- inputs: the K-column checkpoints and what they were trained from --------------------------------------------
-@dataclass
-class Agent:
-    run: str  # run folder name, e.g. c2_memento_pnn_s1
-    run_dir: Path
-    checkpoint: Path
-    sha256: str
-    mode: str
-    model: PNN
-    env_id: str
-    env_kwargs: dict
-    start_buffer: Path | None  # the states the last column was trained from (None: game starts)
-    context_buffers: list[Path]  # buffers 1..K-1 (memento_pnn only; [] otherwise)
-    selection_rank: int = 1  # 0: the pipeline's chosen seed of its context
-
-    @property
-    def num_columns(self) -> int:
-        return self.model.num_columns
-
-
-def resolve_lineage_path(ckpt_path: Path, path: str | None, want_sha256: str | None, what: str) -> Path:
-    """A path of a checkpoint's lineage (relative to the trainer's cwd, i.e. the pipeline folder), checked by
-    sha256: tried as given, then against the working directory and the checkpoint's parent folders."""
-    if not path:
-        raise AnalysisError(f"{ckpt_path}: field 'lineage' names no {what}")
-    candidates = [Path(path)] + [parent / path for parent in ckpt_path.resolve().parents[:3]]
-    for c in candidates:
-        if c.is_file() and (not want_sha256 or sha256_file(c) == want_sha256):
-            return c
-    raise AnalysisError(f"{ckpt_path}: {what} {path} of its lineage not found (or its sha256 differs)")
-
-
-def run_folders(paths: tuple[str, ...]) -> tuple[list[Path], dict, Path]:
-    """The run folders to look at, the pipeline's selections (if a pipeline folder is given) and the default
-    output folder."""
-    if not paths:
-        raise AnalysisError("no folder given: expected a pipeline.py folder or run folders (analyze.py FOLDER...)")
-    folders, selections = [], {}
-    for p in map(Path, paths):
-        if not p.is_dir():
-            raise AnalysisError(f"{p}: folder not found, expected a pipeline.py folder or a run folder")
-        if (p / "pipeline.json").is_file():
-            try:
-                selections.update(json.loads((p / "pipeline.json").read_text()).get("selections") or {})
-            except json.JSONDecodeError as e:
-                raise AnalysisError(f"{p / 'pipeline.json'}: not JSON ({e.msg})") from None
-            folders += sorted(d for d in (p / "runs").glob("*") if d.is_dir())
-        else:
-            folders.append(p)
-    if len(paths) == 1 and (Path(paths[0]) / "pipeline.json").is_file():
-        default_out = Path(paths[0]) / "analysis"
-    else:
-        default_out = Path(os.path.commonpath([str(f.resolve()) for f in folders])) / "analysis"
-        if len(folders) == 1:
-            default_out = folders[0].resolve().parent / "analysis"
-    return folders, selections, default_out
-
-
-def find_agents(args: Args) -> tuple[list[Agent], Path]:
-    folders, selections, default_out = run_folders(args.paths)
-    chosen = {sel.get("chosen") for sel in selections.values() if isinstance(sel, dict)}
-    agents = []
-    for folder in folders:
-        path = folder / args.checkpoint_file
-        if not path.is_file():
-            continue
-        ckpt = load_checkpoint(path)
-        mode = ckpt.get("mode") or (ckpt.get("lineage") or {}).get("mode")
-        if mode not in NEW_COLUMN_MODES or int(ckpt["model"]["architecture"]["num_columns"]) < 2:
-            continue
-        env = ckpt.get("env") or {}
-        if "env_id" not in env:
-            raise AnalysisError(f"{path}: field 'env.env_id' missing, expected a checkpoint of ppo_pnn_memento.py")
-        _, backend = env_info_for(env["env_id"], env.get("preprocessing"))  # the game as the checkpoint trained
-        lineage = ckpt.get("lineage") or {}
-        start = (resolve_lineage_path(path, lineage.get("memento_buffer"), lineage.get("memento_buffer_sha256"),
-                                      "memento buffer") if lineage.get("memento_buffer") else None)
-        context = []
-        if mode == "memento_pnn":
-            try:
-                context = [Path(b) for b in cs.resolve_context_buffers(path, ckpt, [])]
-            except cs.SelectorError:
-                context = []  # a lineage without every buffer: transfer only
-        agents.append(Agent(run=folder.name, run_dir=folder, checkpoint=path, sha256=sha256_file(path), mode=mode,
-                            model=PNN.from_checkpoint(ckpt).eval(), env_id=env["env_id"],
-                            env_kwargs={"episodic_life": False, "clip_rewards": False,
-                                        "max_episode_frames": args.max_episode_frames, **backend},
-                            start_buffer=start, context_buffers=context,
-                            selection_rank=0 if folder.name in chosen else 1))
-    if not agents:
-        raise AnalysisError(f"{', '.join(args.paths)}: no run with a {args.checkpoint_file} of >= 2 columns "
-                            f"(modes {', '.join(NEW_COLUMN_MODES)}) found")
-    games = {a.env_id for a in agents}
-    if len(games) > 1:
-        raise AnalysisError(f"the runs are of {len(games)} games ({', '.join(sorted(games))}), expected one")
-    agents.sort(key=lambda a: (a.num_columns, a.mode != "memento_pnn", a.run))
-    return agents, Path(args.out) if args.out else default_out
-
-
-# ----- playing games: one env per game, its own random streams --------------------------------------------------
-@dataclass
-class GameResult:
-    game: int
-    score: float  # game score at the end: the start state's score + the return
-    start_score: float  # game score of the start state (0 from a game start)
-    steps: int
-    column_steps: list[int]
-    capped: bool = False  # stopped by max_steps (not a whole game)
-
-
-class FixedColumn:
-    """The selector interface (column_selector.py) for one column acting throughout."""
-
-    def __init__(self, column: int, num_slots: int):
-        self.active = np.full(num_slots, int(column), np.int64)
-
-    def begin(self, slots) -> None:
-        pass
-
-    def choose(self, features, game_scores, active_slots) -> np.ndarray:
-        return self.active
-
-
-def game_streams(seed: int, game: int) -> tuple[int, np.random.Generator]:
-    """Game g's env seed and exploration generator: independent of every other game and of its env slot."""
-    env_ss, explore_ss = np.random.SeedSequence([int(seed), int(game)]).spawn(2)
-    return int(env_ss.generate_state(1)[0]), np.random.default_rng(explore_ss)
-
-
-def play_games(model: PNN, agent_env: tuple[str, dict], num_games: int, seed: int, start_buffer, selector, *,
-               epsilon: float, parallel: int, max_steps: int | None = None, observe: Callable | None = None,
-               stop: Callable[[], bool] | None = None) -> list[GameResult]:
-    """Play games 0..num_games-1 (or until stop()), `parallel` at a time, each in its own one-game env: from a
-    fresh game, or from a uniformly sampled state of `start_buffer` (the env's own Memento reset, seeded per
-    game). Every step: all columns' forward pass, selector.choose() picks the acting column per slot,
-    epsilon-greedy on its logits, observe(games, obs, features, acting, scores) sees the active slots."""
-    env_id, env_kwargs = agent_env
-    buffer = MementoBuffer.load(start_buffer) if isinstance(start_buffer, (str, Path)) else start_buffer
-    envs: list = [None] * parallel
-    game_of = np.full(parallel, -1, np.int64)
-    scores, starts, steps = np.zeros(parallel), np.zeros(parallel), np.zeros(parallel, np.int64)
-    column_steps = np.zeros((parallel, model.num_columns), np.int64)
-    rngs: list[np.random.Generator | None] = [None] * parallel
-    obs = np.zeros((parallel, *model.obs_shape), np.uint8)
-    next_game, results = 0, []
-
-    def start(slot: int) -> None:
-        nonlocal next_game
-        if next_game >= num_games:
-            game_of[slot] = -1
-            return
-        env_seed, rngs[slot] = game_streams(seed, next_game)
-        envs[slot] = make_vector_env(env_id, 1, env_seed, memento_buffer=buffer, num_workers=0, **env_kwargs)
-        o, _ = envs[slot].reset()
-        obs[slot] = o[0]
-        scores[slot] = starts[slot] = envs[slot].clone_states([0])[0]["game_score"] if buffer is not None else 0.0
-        game_of[slot], steps[slot], column_steps[slot] = next_game, 0, 0
-        selector.begin([slot])
-        next_game += 1
-
-    def finish(slot: int, capped: bool) -> None:
-        results.append(GameResult(int(game_of[slot]), float(scores[slot]), float(starts[slot]), int(steps[slot]),
-                                  column_steps[slot].tolist(), capped))
-        envs[slot].close()
-        envs[slot] = None
-
-    try:
-        for slot in range(parallel):
-            start(slot)
-        while (game_of >= 0).any():
-            active = game_of >= 0
-            with torch.inference_mode():
-                logits, _, features = model.forward_all_columns(torch.from_numpy(obs))
-            acting = np.asarray(selector.choose(torch.cat(features, 1), scores.copy(), active), np.int64).copy()
-            if observe is not None:
-                idx = np.flatnonzero(active)
-                observe(game_of[idx], obs[idx], [f.numpy()[idx] for f in features], acting[idx], scores[idx])
-            greedy = logits[torch.from_numpy(acting), torch.arange(parallel)].argmax(1).numpy()
-            for slot in np.flatnonzero(active):
-                rng = rngs[slot]
-                explore = rng.random() < epsilon
-                action = int(rng.integers(model.num_actions)) if explore else int(greedy[slot])
-                o, reward, _, _, info = envs[slot].step(np.array([action]))
-                scores[slot] += float(reward[0])
-                steps[slot] += 1
-                column_steps[slot, acting[slot]] += 1
-                obs[slot] = o[0]
-                ended = "_episode" in info and bool(info["_episode"][0])
-                if ended or (max_steps is not None and steps[slot] >= max_steps):
-                    finish(slot, not ended)
-                    start(slot)
-            if stop is not None and stop():
-                break
-    finally:
-        for env in envs:
-            if env is not None:
-                env.close()
-    return sorted(results, key=lambda r: r.game)
-
-
-# ----- statistics --------------------------------------------------------------------------------------------------
-def bootstrap_ci(statistic: Callable[[np.ndarray], float], num_units: int, resamples: int, seed: int
-                 ) -> tuple[float | None, float | None]:
-    """95% percentile bootstrap CI of statistic(units) over resamples of the independent units (games)."""
-    if num_units < 2:
-        return None, None
-    rng = np.random.default_rng(seed)
-    values = [statistic(rng.integers(num_units, size=num_units)) for _ in range(resamples)]
-    values = np.asarray([v for v in values if v is not None and np.isfinite(v)], float)
-    if not len(values):
-        return None, None
-    return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
-
-
-def estimate(values: np.ndarray, resamples: int, seed: int) -> dict:
-    """Mean of independent per-game values with its n and 95% bootstrap CI."""
-    values = np.asarray(values, float)
-    lo, hi = bootstrap_ci(lambda i: values[i].mean(), len(values), resamples, seed)
-    return {"mean": float(values.mean()) if len(values) else None, "ci": [lo, hi], "n": int(len(values))}
-
-
-def fmt_ci(x: float | None, ci, digits: int = 2) -> str:
-    if x is None:
-        return "—"
-    if ci is None or ci[0] is None:
-        return f"{x:.{digits}f} (CI —)"
-    return f"{x:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
 
 # ----- Sec. 4.2.3: pools, samples, classifier, embeddings ----------------------------------------------------------
@@ -531,13 +300,6 @@ def plot_embeddings(path: Path, method: str, maps: dict, samples: list[Sample], 
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
-
-
-def save_figure(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
 
 
 def render(obs: np.ndarray) -> np.ndarray:
@@ -723,319 +485,6 @@ def observation_study(agent: Agent, args: Args, out: Path) -> dict:
             "wall_s": {"play": t_play, "classifier": t_clf, **{f"embedding_{m}": t for m, t in timings.items()}}}
 
 
-# ----- Sec. 5.2: Average Fisher Sensitivity and Average Perturbation Sensitivity -----------------------------------
-def hidden_blocks(model: PNN) -> list[list]:
-    """blocks[c][i]: layer i of column c (the hidden layers whose outputs the later layers and columns read)."""
-    return [list(column.blocks) for column in model.columns]
-
-
-def layer_names(model: PNN) -> list[str]:
-    kind = "conv" if model.arch["kind"] == "conv" else "fc"
-    return [f"{kind}{i + 1}" for i in range(len(model.columns[0].blocks))]
-
-
-@contextlib.contextmanager
-def captured_activations(model: PNN):
-    """Forward hooks that keep every column's hidden-layer outputs, as tensors the policy's gradient reaches: a
-    frozen first layer's output becomes a leaf that requires grad, later ones stay in the graph."""
-    store: dict[tuple[int, int], torch.Tensor] = {}
-    handles = []
-    for c, blocks in enumerate(hidden_blocks(model)):
-        for i, block in enumerate(blocks):
-            def hook(module, inputs, output, key=(c, i)):
-                if not output.requires_grad:
-                    output = output.detach().requires_grad_(True)
-                store[key] = output
-                return output
-            handles.append(block.register_forward_hook(hook))
-    try:
-        yield store
-    finally:
-        for h in handles:
-            h.remove()
-
-
-def fisher_terms(model: PNN, obs: np.ndarray) -> list[dict]:
-    """Per layer i: g2 (C, B, M) = E_{a~pi}[sum over pixels (d log pi(a|s) / d h)^2] of the last column's policy
-    (the raw activations; the std normalisation comes later), h (C, B, M) = sum over pixels of h, h2 of h^2,
-    pixels = the layer's pixels per feature."""
-    params = [p.requires_grad for p in model.parameters()]
-    for p in model.parameters():
-        p.requires_grad_(False)  # gradients of activations only
-    try:
-        with torch.enable_grad(), captured_activations(model) as store:
-            logits, _, _ = model.forward_all_columns(torch.from_numpy(obs))
-            log_pi = torch.log_softmax(logits[-1], 1)
-            probs = log_pi.detach().exp()
-            keys = sorted(store)
-            tensors = [store[k] for k in keys]
-            g2 = {k: torch.zeros(t.shape[:2], dtype=torch.float64) for k, t in zip(keys, tensors)}
-            for a in range(log_pi.shape[1]):  # the expectation over a ~ pi(.|s), exactly
-                grads = torch.autograd.grad(log_pi[:, a].sum(), tensors, retain_graph=True, allow_unused=True)
-                for k, g in zip(keys, grads):
-                    if g is not None:
-                        sq = g.double().pow(2)
-                        g2[k] += probs[:, a, None].double() * (sq.flatten(2).sum(2) if sq.dim() > 2 else sq)
-    finally:
-        for p, flag in zip(model.parameters(), params):
-            p.requires_grad_(flag)
-    layers = []
-    num_columns, num_layers = model.num_columns, len(model.columns[0].blocks)
-    for i in range(num_layers):
-        hs = [store[(c, i)].detach().double() for c in range(num_columns)]
-        per_pixel = [h.flatten(2) if h.dim() > 2 else h[:, :, None] for h in hs]
-        layers.append({"g2": torch.stack([g2[(c, i)] for c in range(num_columns)]).numpy(),
-                       "h": torch.stack([p.sum(2) for p in per_pixel]).numpy(),
-                       "h2": torch.stack([p.pow(2).sum(2) for p in per_pixel]).numpy(),
-                       "pixels": int(per_pixel[0].shape[2])})
-    return layers
-
-
-@dataclass
-class FisherSums:
-    """Per game sums over its states, per layer: g2, h, h2 of shape (G, C, M); states (G,)."""
-    g2: list[np.ndarray]
-    h: list[np.ndarray]
-    h2: list[np.ndarray]
-    pixels: list[int]
-    states: np.ndarray
-
-
-def fisher_sums(model: PNN, obs: np.ndarray, games: np.ndarray, num_games: int, batch: int = 128) -> FisherSums:
-    sums = None
-    for i in range(0, len(obs), batch):
-        terms = fisher_terms(model, obs[i:i + batch])
-        g = games[i:i + batch]
-        if sums is None:
-            sums = FisherSums(*[[np.zeros((num_games, *t["g2"].shape[::2])) for t in terms] for _ in range(3)],
-                              [t["pixels"] for t in terms], np.zeros(num_games))
-        for layer, t in enumerate(terms):
-            for name in ("g2", "h", "h2"):
-                np.add.at(getattr(sums, name)[layer], g, np.moveaxis(t[name], 1, 0))
-        np.add.at(sums.states, g, 1)
-    return sums
-
-
-def unit_stds(sums: FisherSums, games: np.ndarray | None = None) -> list[np.ndarray]:
-    """Per layer (C, M): each unit's std over the states (and pixels) of `games` (all by default)."""
-    out = []
-    for layer in range(len(sums.g2)):
-        sel = slice(None) if games is None else games
-        count = sums.states[sel].sum() * sums.pixels[layer]
-        mean = sums.h[layer][sel].sum(0) / count
-        var = np.maximum(sums.h2[layer][sel].sum(0) / count - mean ** 2, 0.0)
-        out.append(np.sqrt(var))
-    return out
-
-
-def afs(sums: FisherSums, games: np.ndarray | None = None) -> list[dict]:
-    """Rusu et al. (2016) Sec. 3: F(i,k,m) of the normalised activations h/std = std^2 E[(d log pi / d h)^2];
-    AFS(i,k,m) = F(i,k,m) / sum_k F(i,k,m); per layer, the mean over the features with any Fisher information
-    (so that it sums to 1 over the columns)."""
-    sel = slice(None) if games is None else games
-    stds = unit_stds(sums, games)
-    out = []
-    for layer in range(len(sums.g2)):
-        fisher = sums.g2[layer][sel].sum(0) / max(sums.states[sel].sum(), 1) * stds[layer] ** 2  # (C, M)
-        total = fisher.sum(0)
-        used = total > 0
-        share = fisher[:, used] / total[used] if used.any() else np.full((fisher.shape[0], 0), np.nan)
-        out.append({"per_column": share.mean(1) if used.any() else np.full(fisher.shape[0], np.nan),
-                    "per_feature": share, "features": int(fisher.shape[1]), "features_used": int(used.sum())})
-    return out
-
-
-@contextlib.contextmanager
-def perturbed(model: PNN, column: int, layer: int, noise: torch.Tensor, generator: torch.Generator):
-    """Gaussian noise with per-unit std `noise` (M,) added to the output of `layer` of `column` (APS)."""
-    def hook(module, inputs, output):
-        shape = (1, -1) + (1,) * (output.dim() - 2)
-        return output + noise.view(shape).to(output.dtype) * torch.randn(output.shape, generator=generator,
-                                                                       dtype=output.dtype)
-    handle = model.columns[column].blocks[layer].register_forward_hook(hook)
-    try:
-        yield
-    finally:
-        handle.remove()
-
-
-class Reservoir:
-    """A uniform random sample of at most `size` of the observations seen (Algorithm R), with their games."""
-
-    def __init__(self, size: int, seed: int):
-        self.size, self.seen, self.rng = int(size), 0, np.random.default_rng([seed, 13])
-        self.obs: list[np.ndarray] = []
-        self.games: list[int] = []
-
-    def __call__(self, game_ids, obs, features, acting, scores) -> None:
-        for g, o in zip(game_ids, obs):
-            if len(self.obs) < self.size:
-                self.obs.append(o.copy()), self.games.append(int(g))
-            else:
-                j = int(self.rng.integers(self.seen + 1))
-                if j < self.size:
-                    self.obs[j], self.games[j] = o.copy(), int(g)
-            self.seen += 1
-
-
-def percentile_ci(values: np.ndarray) -> list:
-    """95% percentile interval over the first axis of bootstrap values (NaN resamples left out)."""
-    values = np.asarray(values, float)
-    ok = values[np.isfinite(values)]
-    return [float(np.percentile(ok, 2.5)), float(np.percentile(ok, 97.5))] if len(ok) > 1 else [None, None]
-
-
-def transfer_study(agent: Agent, args: Args) -> dict:
-    """AFS and APS of a K-column checkpoint's last column in its own context (its start buffer's states, or
-    game starts): clean games (their states give the AFS), then the same games with noise in one layer of one
-    column at a time."""
-    t0 = time.perf_counter()
-    model, last = agent.model, agent.num_columns - 1
-    env = (agent.env_id, agent.env_kwargs)
-    buffer = MementoBuffer.load(agent.start_buffer) if agent.start_buffer else None
-
-    def play(observer=None):
-        return play_games(model, env, args.transfer_games, args.seed + 200, buffer,
-                          FixedColumn(last, args.num_envs), epsilon=args.epsilon, parallel=args.num_envs,
-                          observe=observer)
-
-    states = Reservoir(args.fisher_states, args.seed)
-    clean = play(states)
-    clean_scores = np.asarray([g.score for g in clean])
-    order = np.argsort(states.games, kind="stable")  # by game: the AFS batches then hold few games each
-    obs, games = np.stack(states.obs)[order], np.asarray(states.games)[order]
-    sums = fisher_sums(model, obs, games, args.transfer_games)
-    t_fisher = time.perf_counter() - t0
-    stds = unit_stds(sums)
-    names = layer_names(model)
-    n, num_columns = args.transfer_games, agent.num_columns
-    resamples = np.random.default_rng([args.seed, 17]).integers(n, size=(args.bootstrap_resamples, n))
-    table = afs(sums)
-    boot_afs = np.asarray([[t["per_column"] for t in afs(sums, idx)] for idx in resamples])  # (R, L, C)
-    clean_return = float(np.mean([g.score - g.start_score for g in clean]))  # what the column adds
-    rows = []
-    for i, name in enumerate(names):
-        for c in range(num_columns):
-            value = table[i]["per_column"][c]
-            row = {"layer": name, "column": c + 1, "afs": None if np.isnan(value) else float(value),
-                   "afs_ci": percentile_ci(boot_afs[:, i, c]), "features": table[i]["features"],
-                   "features_with_fisher": table[i]["features_used"], "aps": []}
-            for sigma in args.aps_noise_std:
-                noise = torch.as_tensor(sigma * stds[i][c], dtype=torch.float32)
-                generator = torch.Generator().manual_seed(args.seed * 1000 + 10 * c + i)
-                with perturbed(model, c, i, noise, generator):
-                    noisy = np.asarray([g.score for g in play()])
-                drop = clean_scores - noisy  # paired: the same games, seeds and start states
-                row["aps"].append({"noise_std": sigma, "drop": float(drop.mean()),
-                                   "ci": percentile_ci(drop[resamples].mean(1)),
-                                   "relative_to_return": float(drop.mean() / clean_return) if clean_return else None,
-                                   "perturbed_score": estimate(noisy, args.bootstrap_resamples, args.seed)})
-            rows.append(row)
-        shown = rows[-num_columns:]
-        print(f"{agent.run}: {name} AFS " + " / ".join("—" if x["afs"] is None else f"{x['afs']:.2f}" for x in shown)
-              + " | APS " + " / ".join(",".join(f"{a['drop']:+.2f}" for a in x["aps"]) for x in shown), flush=True)
-    return {"run": agent.run, "mode": agent.mode, "checkpoint": str(agent.checkpoint),
-            "checkpoint_sha256": agent.sha256, "num_columns": num_columns,
-            "start_states": str(agent.start_buffer) if agent.start_buffer else "game starts", "games": n,
-            "states": int(len(obs)), "states_visited": int(states.seen),
-            "clean_score": estimate(clean_scores, args.bootstrap_resamples, args.seed),
-            "clean_return": clean_return, "aps_noise_std": list(args.aps_noise_std), "layers": names, "rows": rows,
-            "wall_s": {"clean_games_and_fisher": t_fisher, "total": time.perf_counter() - t0}}
-
-
-def read_alphas(metrics: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Every adapter's alpha over training: {metric name: (global_step, value)} from a run's metrics.jsonl."""
-    series: dict[str, list] = {}
-    if not metrics.is_file():
-        return {}
-    for line in metrics.read_text().splitlines():
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a torn last line of a running trainer
-        for key, value in record.items():
-            if key.startswith("pnn/alpha/"):
-                series.setdefault(key, []).append((record["global_step"], value))
-    return {k: (np.asarray([s for s, _ in v]), np.asarray([a for _, a in v])) for k, v in series.items()}
-
-
-def alpha_label(key: str, names: list[str]) -> str:
-    """'pnn/alpha/blocks.1/from_column_1' -> 'conv2 <- column 1' (the adapter of layer 2 reading column 1)."""
-    part, source = key[len("pnn/alpha/"):].rsplit("/", 1)
-    layer = names[int(part.split(".")[1])] if part.startswith("blocks.") else part.replace("_", " ")
-    return f"{layer} <- column {source.rsplit('_', 1)[1]}"
-
-
-def plot_transfer(path: Path, results: list[dict], title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(results), 2, figsize=(11, 3.4 * len(results)), squeeze=False)
-    colours = plt.get_cmap("tab10")
-    for row, res in zip(axes, results):
-        names, k = res["layers"], res["num_columns"]
-        x = np.arange(len(names))
-        bottom = np.zeros(len(names))
-        for c in range(k):
-            vals = np.asarray([next(r["afs"] for r in res["rows"] if r["layer"] == n and r["column"] == c + 1) or 0.0
-                               for n in names])
-            row[0].bar(x, vals, 0.6, bottom=bottom, color=colours(c), label=f"column {c + 1}")
-            bottom += vals
-        row[0].set_xticks(x, names), row[0].set_ylim(0, 1), row[0].set_ylabel("AFS (share per layer)")
-        row[0].set_title(f"{res['run']}: AFS, {res['states']:,} states of {res['games']} games", fontsize=9)
-        row[0].legend(fontsize=7)
-        sigmas = res["aps_noise_std"]
-        width = 0.8 / (k * len(sigmas))
-        for c in range(k):
-            rs = [next(r for r in res["rows"] if r["layer"] == n and r["column"] == c + 1) for n in names]
-            for j, sigma in enumerate(sigmas):
-                aps = [r["aps"][j] for r in rs]
-                vals = np.asarray([a["drop"] for a in aps])
-                err = np.asarray([[v - (a["ci"][0] if a["ci"][0] is not None else v),
-                                   (a["ci"][1] if a["ci"][1] is not None else v) - v] for v, a in zip(vals, aps)]).T
-                slot = c * len(sigmas) + j
-                row[1].bar(x + (slot - (k * len(sigmas) - 1) / 2) * width, vals, width, yerr=err, capsize=2,
-                           color=colours(c), alpha=0.45 + 0.55 * (j + 1) / len(sigmas),
-                           label=f"column {c + 1}, noise {sigma:g} std")
-        row[1].axhline(0, color="k", lw=0.6)
-        row[1].axhline(res["clean_return"], color="grey", lw=0.8, ls="--")
-        row[1].set_xticks(x, names), row[1].set_ylabel("APS: drop of the game score")
-        row[1].set_title(f"APS: {res['games']} games per bar; dashed: the clean return {res['clean_return']:.2f} "
-                         f"(score {res['clean_score']['mean']:.2f})", fontsize=9)
-        row[1].legend(fontsize=6)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, path)
-
-
-def plot_alphas(path: Path, agents: list[Agent], title: str) -> list[dict]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    series = [(a, read_alphas(a.run_dir / "metrics.jsonl")) for a in agents]
-    fig, axes = plt.subplots(1, len(series), figsize=(5.5 * len(series), 3.8), squeeze=False)
-    summary = []
-    for ax, (agent, alphas) in zip(axes[0], series):
-        names = layer_names(agent.model)
-        for key, (steps, values) in sorted(alphas.items()):
-            ax.plot(steps, values, lw=1, label=alpha_label(key, names))
-            summary.append({"run": agent.run, "adapter": alpha_label(key, names), "first": float(values[0]),
-                            "last": float(values[-1]), "max_abs": float(np.abs(values).max()),
-                            "updates": int(len(values))})
-        ax.set_title(f"{agent.run}" + ("" if alphas else " (no alpha records in metrics.jsonl)"), fontsize=9)
-        ax.set_xlabel("agent steps"), ax.set_ylabel("alpha")
-        if alphas:
-            ax.legend(fontsize=6)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, path)
-    return summary
-
-
 # ----- analysis.md ---------------------------------------------------------------------------------------------------
 def git_head() -> str:
     try:
@@ -1167,88 +616,6 @@ def reading_observations(o: dict) -> list[str]:
     return out
 
 
-def transfer_md(t: dict, args: Args) -> list[str]:
-    lines = ["## Does the new column use transfer? (Sec. 5.2; Rusu et al. 2016, Sec. 3)", "",
-             "![AFS and APS](transfer.png)", "", "![alphas over training](alphas.png)", "",
-             f"AFS: each column's share of the Fisher information of the last column's policy with respect to the "
-             f"normalised activations of a layer (mean over the layer's features that have any; 1 = the policy "
-             f"reads only this column there). APS: the drop of the mean game score when Gaussian noise of "
-             f"{' or '.join(f'{x:g}' for x in t['aps_noise_std'])} times each unit's std is added to that layer of "
-             f"that column, on the same games (same seeds and start states); relative to the clean games' mean return "
-             f"(what the column adds to its start states). States and games: the last column's own start states, "
-             f"epsilon {args.epsilon:g}; 95% bootstrap CIs over games."
-             + (" MinAtar's conv2 is the fully connected layer (128 units, written as an 8x8 conv, pnn.py)."
-                if t["env_id"].startswith("MinAtar/") else ""), ""]
-    for res in t["checkpoints"]:
-        sigmas = res["aps_noise_std"]
-        lines += [f"**{res['run']}** ({res['mode']}, {res['num_columns']} columns, `{Path(res['checkpoint']).name}`,"
-                  f" sha256 {res['checkpoint_sha256'][:12]}; start states: {res['start_states']}; {res['games']} "
-                  f"games, {res['states']:,} states for the AFS; clean score "
-                  f"{fmt_ci(res['clean_score']['mean'], res['clean_score']['ci'])}, clean return "
-                  f"{res['clean_return']:.2f}):", "",
-                  "| layer | column | AFS [95% CI] | features with Fisher info | "
-                  + " | ".join(f"APS, noise {x:g} std: drop [95% CI] (of the return)" for x in sigmas) + " |",
-                  "|---|---|---|---|" + "---|" * len(sigmas)]
-        for r in res["rows"]:
-            aps = [f"{fmt_ci(a['drop'], a['ci'])} "
-                   f"({'—' if a['relative_to_return'] is None else format(a['relative_to_return'], '+.0%')})"
-                   for a in r["aps"]]
-            lines.append(f"| {r['layer']} | {r['column']} | {fmt_ci(r['afs'], r['afs_ci'], 3)} | "
-                         f"{r['features_with_fisher']}/{r['features']} | " + " | ".join(aps) + " |")
-        lines.append("")
-    if t["alphas"]:
-        lines += ["Adapters' alpha (first and last logged value, largest |alpha|):", "",
-                  "| run | adapter | first | last | max abs |", "|---|---|---|---|---|"]
-        lines += [f"| {a['run']} | {a['adapter']} | {a['first']:.4f} | {a['last']:.4f} | {a['max_abs']:.4f} |"
-                  for a in t["alphas"]]
-        lines.append("")
-    return lines
-
-
-def reading_transfer(t: dict, args: Args) -> list[str]:
-    out = []
-    for res in t["checkpoints"]:
-        k = res["num_columns"]
-        old = [r for r in res["rows"] if r["column"] < k and r["afs"] is not None]
-        if old:
-            shares = ", ".join(f"{r['layer']} {r['afs']:.2f}" for r in old)
-            out.append(f"{res['run']}: the earlier column(s) hold this share of the policy's Fisher information per "
-                       f"layer: {shares} (the rest is the new column's own).")
-        sigma, j = max((x, j) for j, x in enumerate(res["aps_noise_std"]))
-        hurt = [(r, r["aps"][j]) for r in res["rows"] if r["aps"][j]["ci"][0] is not None and r["aps"][j]["ci"][0] > 0]
-        if hurt:
-            out.append(f"Noise of {sigma:g} std costs a measurable part of the return ({res['clean_return']:.2f} over "
-                       f"the start states) only in " + ", ".join(
-                           f"column {r['column']} {r['layer']} ({a['drop']:.2f}"
-                           + ("" if a["relative_to_return"] is None else f", {a['relative_to_return']:.0%}") + ")"
-                           for r, a in hurt) + "; in every other (column, layer) its 95% CI includes no drop.")
-        else:
-            out.append(f"Noise of {sigma:g} std in any one (column, layer) costs no measurable part of the return "
-                       f"({res['clean_return']:.2f}): every APS CI includes 0.")
-        leaned_on = [r for r in res["rows"] if r["column"] < k and r["afs"] is not None and r["afs"] >= 0.2
-                     and not (r["aps"][j]["ci"][0] is not None and r["aps"][j]["ci"][0] > 0)]
-        if leaned_on:
-            out.append("The two measures disagree for " + ", ".join(
-                f"column {r['column']} {r['layer']} (AFS {r['afs']:.2f}, no measurable APS)" for r in leaned_on)
-                + ": the policy's log-probabilities are locally sensitive to it, but noise there costs no "
-                  "measurable score.")
-        alphas = [a for a in t["alphas"] if a["run"] == res["run"]]
-        if alphas:
-            out.append(f"{res['run']}'s adapter alphas went from " + ", ".join(
-                f"{a['first']:.3f} to {a['last']:.3f} ({a['adapter']})" for a in alphas)
-                + f" over {alphas[0]['updates']} updates.")
-        unused = [r for r in res["rows"] if r["afs"] is not None and r["afs"] < args.prune_afs_below
-                  and all(a["ci"][0] is not None and a["ci"][0] <= 0 <= a["ci"][1] for a in r["aps"])]
-        if unused:
-            out.append("Unused by this measure (AFS below " f"{args.prune_afs_below:g} and every APS CI including 0), "
-                       "so candidates for pruning: " + ", ".join(f"column {r['column']} {r['layer']}" for r in unused)
-                       + ".")
-        else:
-            out.append(f"No (column, layer) of {res['run']} is unused by this measure (AFS below "
-                       f"{args.prune_afs_below:g} with every APS CI including 0).")
-    return out
-
-
 def write_md(path: Path, args: Args, obs: dict | None, transfer: dict | None, wall_s: float, game: str,
              command: str) -> None:
     lines = [f"# Observation space and transfer: {game}", ""]
@@ -1358,8 +725,23 @@ def analyse(args: Args, command: str | None, t0: float) -> dict:
     return {"out": out, "written": written, "observations": obs, "transfer": transfer, "wall_s": wall}
 
 
+# --help in groups (cli.py): the first field of each -> (group, title); what an unset flag does; metavars
+HELP_SECTIONS = {"paths": ("inputs", "What to analyse and where to write"),
+                 "seed": ("games", "The games both studies play"),
+                 "pool_size": ("observations", "Sec. 4.2.3: the observation space (Fig. 4.5-4.6, classifier, "
+                                               "selectors)"),
+                 "transfer_games": ("transfer", "Sec. 5.2: transfer (AFS, APS, the alphas)"),
+                 "bootstrap_resamples": ("report", "Statistics and analysis.md")}
+HELP_UNSET = {"out": "<pipeline folder>/analysis, or <the run folders' common parent>/analysis",
+              "embedding_run": "the pipeline's chosen seed of the lowest context, else the first run found",
+              "paths": "none: name at least one folder"}
+METAVARS = {"paths": "FOLDER [FOLDER ...]", "out": "PATH", "embedding_run": "RUN"}
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
+    parsed = tyro.cli(cli.sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS), args=argv,
+                      description=__doc__.split("\n\n")[0])
+    args = Args(**cli.flatten(parsed))
     try:
         given = list(sys.argv[1:] if argv is None else argv)
         for i, a in enumerate(given[:-1]):  # the note is printed above; the command line names it only

@@ -112,7 +112,7 @@ def atari_env_info(spec: AtariSpec, frame_skip: int = 4, noop_max: int = 30) -> 
 
 def env_info_for(env_id: str, preprocessing: dict | None = None) -> tuple[dict, dict]:
     """The env_info this backend builds now for `env_id` with a checkpoint's `preprocessing` settings, and the
-    make_vector_env keyword arguments that reproduce them (memento_env.env_info_for)."""
+    make_vector_env keyword arguments that reproduce them (game_backends.env_info_for)."""
     p = preprocessing or {}
     kwargs = {"noop_max": int(p.get("noop_max", 30)), "frame_skip": int(p.get("frame_skip", 4))}
     return atari_env_info(atari_spec(env_id), kwargs["frame_skip"], kwargs["noop_max"]), kwargs

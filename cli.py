@@ -14,7 +14,7 @@ from __future__ import annotations
 import ast
 import inspect
 import typing
-from dataclasses import MISSING, asdict, field, fields, make_dataclass
+from dataclasses import MISSING, field, fields, is_dataclass, make_dataclass
 from typing import Annotated
 
 import tyro
@@ -39,9 +39,14 @@ def sectioned(cls, sections: dict[str, tuple[str, str]], unset: dict[str, str] |
     hints, docs = typing.get_type_hints(cls, include_extras=True), field_docstrings(cls)
     extra_before = {before: (name, text) for name, (before, text) in extra_flags.items()}
     groups: dict[str, tuple[str, list]] = {}
+    nested = []  # a dataclass field (e.g. a job's resources) keeps its own group and its --field.subfield flags
     for f in fields(cls):
         if f.name in sections:
             groups[sections[f.name][0]] = (sections[f.name][1], [])
+        if is_dataclass(hints[f.name]):
+            nested.append((f.name, Annotated[hints[f.name], tyro.conf.arg(help=docs.get(f.name, ""))],
+                           field(default_factory=f.default_factory)))
+            continue
         section_fields = list(groups.values())[-1][1]
         if f.name in extra_before:
             name, text = extra_before[f.name]
@@ -69,12 +74,19 @@ def sectioned(cls, sections: dict[str, tuple[str, str]], unset: dict[str, str] |
         has_required = any(len(x) == 2 for x in section_fields)
         parts.append((name, kind) if has_required else (name, kind, field(default_factory=section)))
     parts.sort(key=lambda x: len(x) == 3)
-    return make_dataclass(cls.__module__, parts)
+    return make_dataclass(cls.__module__, parts + nested)
 
 
 def flatten(parsed) -> dict:
-    """The flat field values of a parsed `sectioned` dataclass."""
-    return {k: v for section in asdict(parsed).values() for k, v in section.items()}
+    """The flat field values of a parsed `sectioned` dataclass (a nested dataclass field stays one value)."""
+    flat = {}
+    for f in fields(parsed):
+        value = getattr(parsed, f.name)
+        if type(value).__name__ == f.name and is_dataclass(value):  # a section: its fields, flat
+            flat.update({g.name: getattr(value, g.name) for g in fields(value)})
+        else:
+            flat[f.name] = value
+    return flat
 
 
 def flag_pair(flat: dict, name: str, both_given: str) -> bool | None:

@@ -33,7 +33,8 @@ import numpy as np
 import torch
 import tyro
 
-from memento_env import MementoBuffer, atomic_write, env_info_for, make_vector_env, sha256_file
+from game_backends import env_info_for, make_vector_env
+from memento_env import MementoBuffer, atomic_write, sha256_file
 from pnn import PNN, load_checkpoint
 
 SELECTOR_FORMAT = "memento-pnn column selector v1"

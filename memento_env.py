@@ -1,15 +1,12 @@
 """memento_env.py — what every game backend shares: the Memento reset, the episode counters and frame budget, the
-Memento buffer file and its checks, the backend contract and `make_vector_env`, the one door to the backends.
+Memento buffer file and its checks, and the backend contract (ClonableVectorEnv). It imports no backend.
 
-Backends (each one file; make_vector_env and `_backend` pick it by env id):
-- atari_env.py: ale-py `*NoFrameskip-v4` ids, the deepmind stack, emulators in worker processes;
-- minatar_env.py: `MinAtar/<Game>-v1` ids (Young & Tian 2019), in-process;
-- gym_env.py: other gymnasium ids with 1-D observations (CartPole-v1), no clone/restore.
-A column trained in stage 1 sees exactly the observations it sees in stages 2 and 3 (thesis Sec. 3.2.2, 4.1.2)
-because all of them build their envs here. A clonable backend's vector env satisfies `ClonableVectorEnv` and starts
-its Memento episodes with `memento_reset`, so a third backend (Procgen, a robot simulator: Sec. 5.2) is one more file
-and one more branch in `_backend` and `make_vector_env`. This module and the backends must not import torch: Atari's
-worker processes stay small.
+The backends (atari_env.py, minatar_env.py, gym_env.py) build on this module; game_backends.py picks one by env id
+(make_vector_env, env_info_for, observation_shape, check_restore_fidelity). A column trained in stage 1 sees exactly
+the observations it sees in stages 2 and 3 (thesis Sec. 3.2.2, 4.1.2) because all of them build their envs there.
+A clonable backend's vector env satisfies `ClonableVectorEnv` and starts its Memento episodes with `memento_reset`,
+so a third backend (Procgen, a robot simulator: Sec. 5.2) is one more file and one more branch in game_backends.py.
+This module and the backends must not import torch: Atari's worker processes stay small.
 
 The frame cap (`max_episode_frames`) counts the frames since the episode's start state, a fresh game or a
 Memento state alike (gym's TimeLimit restarted at every reset() in the thesis's pipeline); the "frames" reported
@@ -72,17 +69,6 @@ def is_minatar_id(env_id: str) -> bool:
     return isinstance(env_id, str) and env_id.startswith("MinAtar/")
 
 
-def _backend(env_id: str):
-    """The module of a clonable game's backend, imported on first use (the backends import this module)."""
-    if is_minatar_id(env_id):
-        import minatar_env
-
-        return minatar_env
-    import atari_env  # any other id: atari_spec refuses it with the one-line error of a bad Atari id
-
-    return atari_env
-
-
 @runtime_checkable
 class ClonableVectorEnv(Protocol):
     """The backend contract: what a clonable game backend's vector env provides (atari_env.MementoAtariVectorEnv,
@@ -108,67 +94,6 @@ class ClonableVectorEnv(Protocol):
     def restore_states(self, indices: list[int], states: list[dict]) -> np.ndarray: ...
 
     def close(self, **kwargs) -> None: ...
-
-
-def env_info_for(env_id: str, preprocessing: dict | None = None) -> tuple[dict, dict]:
-    """The env_info memento_env would build now for `env_id` with a checkpoint's `preprocessing` settings (the
-    game-defining fields only), and the make_vector_env keyword arguments that reproduce them."""
-    return _backend(env_id).env_info_for(env_id, preprocessing)
-
-
-def observation_shape(env_id: str) -> tuple[int, ...]:
-    """One observation of a clonable game: Atari's frame stack or MinAtar's channel grid."""
-    return _backend(env_id).observation_shape(env_id)
-
-
-def check_restore_fidelity(env_id: str, states: list[dict], num_steps: int = 200, seed: int = 0,
-                           max_states: int = 8, frame_skip: int = 4) -> None:
-    """Restore a sample of `states` into two emulators with different histories, play the same random actions
-    in both for `num_steps` agent steps and compare what they show at every step (frame_skip: Atari's).
-    Raises RestoreFidelityError naming the game on the first divergence."""
-    if is_minatar_id(env_id):
-        return _backend(env_id).check_restore_fidelity(env_id, states, num_steps, seed, max_states)
-    return _backend(env_id).check_restore_fidelity(env_id, states, num_steps, seed, max_states, frame_skip)
-
-
-def make_vector_env(env_id: str, num_envs: int, seed: int, *, memento_buffer: str | Path | None = None,
-                    episodic_life: bool = True, clip_rewards: bool = True, max_episode_frames: int = 108_000,
-                    noop_max: int = 30, frame_skip: int = 4, num_workers: int | None = None,
-                    sticky_action_prob: float = 0.1, difficulty_ramping: bool = True,
-                    fire_after_life_loss: bool = False):
-    """Atari `*NoFrameskip-v4` -> deepmind-stack atari_env.MementoAtariVectorEnv; `MinAtar/<Game>-v1` ->
-    minatar_env.MinAtarVectorEnv (sticky_action_prob, difficulty_ramping: MinAtar's settings; episodic_life,
-    noop_max, frame_skip, num_workers: Atari's); 1-D-obs gymnasium ids -> gym_env.GymVectorEnv.
-
-    SAME_STEP autoreset. infos["episode"] = {"r", "score", "l", "frames", "episode_frames"} and infos["_episode"]
-    appear only on steps where some env's game ended (game over or frame cap), never on a mere life loss. In a
-    Memento episode "r" is the return since the restored start state, "score" = the start state's game score +
-    "r", "l" / "frames" continue the stored game's counters, and "episode_frames" counts the frames since the start
-    state (the frame cap counts those). `memento_buffer` may also be an already loaded MementoBuffer.
-    num_workers: None = min(num_envs, cpu count); 0 = run in-process. fire_after_life_loss (Atari, full games): the
-    NOOP + FIRE that training's EpisodicLife soft reset injects after a lost life, also without episodic_life.
-    """
-    if is_minatar_id(env_id):
-        from minatar_env import MinAtarVectorEnv
-
-        return MinAtarVectorEnv(env_id, num_envs, seed, memento_buffer=memento_buffer, clip_rewards=clip_rewards,
-                                max_episode_frames=max_episode_frames, sticky_action_prob=sticky_action_prob,
-                                difficulty_ramping=difficulty_ramping)
-    if is_atari_id(env_id):
-        from atari_env import MementoAtariVectorEnv
-
-        return MementoAtariVectorEnv(env_id, num_envs, seed, memento_buffer=memento_buffer,
-                                     episodic_life=episodic_life, clip_rewards=clip_rewards,
-                                     max_episode_frames=max_episode_frames, noop_max=noop_max,
-                                     frame_skip=frame_skip, num_workers=num_workers,
-                                     fire_after_life_loss=fire_after_life_loss)
-    if memento_buffer is not None:
-        raise EnvError(f"env id {env_id!r}: a Memento buffer needs an Atari '<Game>{ATARI_SUFFIX}' or a "
-                       f"'MinAtar/<Game>-v1' id")
-    from gym_env import GymVectorEnv
-
-    # CartPole has no reward to clip (all +1); clip_rewards is honoured anyway for symmetry
-    return GymVectorEnv(env_id, num_envs, seed, clip_rewards=clip_rewards)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -515,14 +440,22 @@ def _check_arrays(arrays: dict, where: str) -> None:
                           f"unicode JSON string")
 
 
+def metadata_observation_shape(meta: dict) -> tuple[int, ...] | None:
+    """The observation shape a buffer's metadata defines: MinAtar's preprocessing.obs_shape, Atari's frame stack
+    of screen_size x screen_size frames (None: neither, e.g. an old or foreign file; the game check at use decides)."""
+    p = meta.get("preprocessing") or {}
+    if "obs_shape" in p:
+        return tuple(int(x) for x in p["obs_shape"])
+    if "frame_stack" in p and "screen_size" in p:
+        return (int(p["frame_stack"]), int(p["screen_size"]), int(p["screen_size"]))
+    return None
+
+
 def _check_observations(observations: np.ndarray, meta: dict, where: str) -> None:
     env_id = meta.get("env_id")
-    if not (is_atari_id(env_id) or is_minatar_id(env_id)):
+    expected = metadata_observation_shape(meta) if is_atari_id(env_id) or is_minatar_id(env_id) else None
+    if expected is None:
         return
-    try:
-        expected = observation_shape(env_id)
-    except EnvError as e:
-        raise BufferError(f"{where}: field 'metadata.env_id': {e}") from None
     if tuple(observations.shape[1:]) != tuple(expected):
         raise BufferError(f"{where}: field 'observations' has rows of shape {tuple(observations.shape[1:])}, "
                           f"expected {tuple(expected)} for {env_id}")
@@ -547,7 +480,6 @@ def _parse_metadata(md: np.ndarray, where: str) -> dict:
 __all__ = [
     "ATARI_SUFFIX", "BufferError", "BufferIncompatibleError", "ClonableVectorEnv", "EnvError", "Episode",
     "FORMAT_VERSION", "FRAME_CAP_COUNTS", "IncompatibleError", "MementoBuffer", "RestoreFidelityError", "StartRows",
-    "WorkerError", "atomic_write", "check_restore_fidelity", "check_same_game", "check_states", "env_info_for",
-    "is_atari_id", "is_minatar_id", "load_buffer_for", "make_vector_env", "memento_reset", "observation_shape",
-    "one_line", "sha256_file",
+    "WorkerError", "atomic_write", "check_same_game", "check_states", "is_atari_id", "is_minatar_id",
+    "load_buffer_for", "memento_reset", "metadata_observation_shape", "one_line", "sha256_file",
 ]

@@ -174,7 +174,7 @@ def minatar_restore(env, data: bytes) -> None:
 
 def env_info_for(env_id: str, preprocessing: dict | None = None) -> tuple[dict, dict]:
     """The env_info this backend builds now for `env_id` with a checkpoint's `preprocessing` settings, and the
-    make_vector_env keyword arguments that reproduce them (memento_env.env_info_for)."""
+    make_vector_env keyword arguments that reproduce them (game_backends.env_info_for)."""
     p = preprocessing or {}
     kwargs = {"sticky_action_prob": float(p.get("sticky_action_prob", 0.1)),
               "difficulty_ramping": bool(p.get("difficulty_ramping", True))}
@@ -326,7 +326,7 @@ class MinAtarVectorEnv(VectorEnv):
 
 def check_restore_fidelity(env_id: str, states: list[dict], num_steps: int = 200, seed: int = 0,
                            max_states: int = 8) -> None:
-    """MinAtar's restore-fidelity check (memento_env.check_restore_fidelity): two games with different histories
+    """MinAtar's restore-fidelity check (game_backends.check_restore_fidelity): two games with different histories
     (and RNG streams) restore each state, show its stored observation, and replay the same random actions
     identically (sticky-action draws included)."""
     spec = minatar_spec(env_id)

@@ -15,10 +15,12 @@ Defaults are Table 4.1 plus the RLlib Atari PPO settings the thesis ran with. Un
 --nproc-per-node G ppo_pnn_memento.py ...) each of the G processes steps num_envs / G of the envs and the
 gradients are averaged over them: the batch, the minibatch and every default mean what they mean in one process.
 
-Read top to bottom: Args; the pure pieces (GAE, the KL rules, the plateau rule); what stage inputs and resumes
-may combine; the PPO loss; setup (stage inputs, envs, model, run folder); one update's phases (rollout, GAE, the
-PPO epochs) and its bookkeeping (metrics, best.pt, plateau, candidates, latest.pt); train(), the loop that calls
-them; the command line. The torchrun collectives are in ranks.py: in one process each is a no-op.
+Read top to bottom: Args; the pure pieces (GAE, the KL rules); the PPO loss; setup (envs, model, Adam); one
+update's phases (rollout, GAE, the PPO epochs) and what follows it (metrics, best.pt, the plateau check,
+candidates); train(), the loop that calls them; the command line. Elsewhere, each in one file: the plateau rule
+(plateau.py); the run's bookkeeping (run_bookkeeping.py: what stage inputs and resumes may combine, the run folder,
+checkpoints, wandb, the opening and closing lines); the torchrun collectives and the device (ranks.py: in one
+process each collective is a no-op).
 """
 
 from __future__ import annotations
@@ -26,13 +28,11 @@ from __future__ import annotations
 import collections
 import ctypes
 import json
-import math
 import os
 import random
-import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -41,10 +41,16 @@ import torch
 import tyro
 
 import cli
-from memento_env import MementoBuffer, atomic_write, check_same_game, is_atari_id, make_vector_env, sha256_file
-from pnn import PNN, load_checkpoint, save_checkpoint
-from ranks import (Ranks, all_gather, all_mean, any_rank, average_gradients, global_explained_variance,
-                   global_mean_std, leave_ranks, parameters_sha256, rank_seeds, ranks_from_env, start_ranks)
+from game_backends import make_vector_env
+from memento_env import atomic_write, check_same_game, is_atari_id
+from plateau import check_boundaries, plateau_check, plateau_reached
+from pnn import PNN
+from ranks import (Ranks, all_gather, all_mean, average_gradients, global_explained_variance, global_mean_std,
+                   leave_ranks, rank_seeds, ranks_from_env, start_ranks, training_device)
+from run_bookkeeping import (ETA_WINDOW_UPDATES, MODES_WITH_A_NEW_COLUMN, MetricsLog, Stage, StopFlag, announce,
+                             candidate_name, continued_kl_coeff, continued_optimizer_state, env_states_from_checkpoint,
+                             finish, format_duration, new_run_dir, new_train_state, resume_run, save, stage_inputs,
+                             start_wandb, stop_agreed)
 
 
 @dataclass
@@ -187,7 +193,7 @@ class Args:
         return self.batch_size // self.num_minibatches
 
 
-# ----- pure pieces: GAE, KL adaptation, plateau ---------------------------------------------------------------------
+# ----- pure pieces: GAE, KL adaptation (the plateau rule: plateau.py) ----------------------------------------------
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
                 gamma: float, gae_lambda: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Advantages and value targets for a (T, N) fragment. dones[t] = the episode ended with the action of step t
@@ -232,347 +238,6 @@ def adapt_kl_coeff_rllib(kl_coeff: float, kl: float, kl_target: float) -> float:
 
 
 KL_ADAPTATION = {"rllib": adapt_kl_coeff_rllib, "eq2.32": adapt_kl_coeff}
-
-PLATEAU_CONFIDENCE = 0.95  # one-sided: a check passes only when the improvement is significantly below the bar
-PLATEAU_SCORE_FLOOR = 1.0  # game points: the relative improvement of a mean score near 0 is taken against 1 point
-
-
-@dataclass
-class PlateauCheck:
-    """One comparison of two adjacent windows of per-game scores, (b - 2W, b - W] and (b - W, b] at boundary b."""
-    boundary_step: int
-    games_previous: int
-    games_recent: int
-    mean_previous: float | None
-    mean_recent: float | None
-    improvement: float | None  # (mean_recent - mean_previous) / max(|mean_previous|, PLATEAU_SCORE_FLOOR)
-    upper_bound: float | None  # its one-sided 95% upper confidence bound (Welch's t)
-    passed: bool | None  # upper_bound < min_improvement; None: too few games, the check does not count
-
-
-def welch_upper_bound(previous: np.ndarray, recent: np.ndarray, confidence: float) -> float:
-    """One-sided upper confidence bound of mean(recent) - mean(previous) by Welch's t (unequal variances,
-    Welch-Satterthwaite degrees of freedom)."""
-    from scipy import stats
-
-    difference = float(recent.mean() - previous.mean())
-    var_previous, var_recent = previous.var(ddof=1) / len(previous), recent.var(ddof=1) / len(recent)
-    se_squared = var_previous + var_recent
-    if se_squared == 0:  # every game of both windows scored the same: the difference is exact
-        return difference
-    dof = se_squared ** 2 / (var_previous ** 2 / (len(previous) - 1) + var_recent ** 2 / (len(recent) - 1))
-    return difference + float(stats.t.ppf(confidence, dof)) * math.sqrt(se_squared)
-
-
-def plateau_check(game_steps: list[int], game_scores: list[float], boundary_step: int, window_steps: int,
-                  min_games: int, min_improvement: float) -> PlateauCheck:
-    """The plateau rule's check at one window boundary, from the per-game scores and the agent step at which each
-    game ended (in step order). It passes when even the optimistic end of the improvement's 95% confidence
-    interval is below `min_improvement`: the mean game score has stopped rising by that much per window. The
-    bound is Welch's on the difference of the means, divided by max(|mean_previous|, 1 point) as if that were
-    exact. It errs towards "still improving": with per-game sd s and n games per window a check passes only when
-    about 1.645 s sqrt(2 / n) is below min_improvement x the mean (mean 80, sd 30, 5%: some 2,000 games a window
-    pass reliably, 200 hardly ever), so a run with few games is not stopped."""
-    steps = np.asarray(game_steps, dtype=np.int64)
-    scores = np.asarray(game_scores, dtype=np.float64)
-    start, middle, end = np.searchsorted(steps, [boundary_step - 2 * window_steps, boundary_step - window_steps,
-                                                 boundary_step], side="right")
-    previous, recent = scores[start:middle], scores[middle:end]
-    means = [float(w.mean()) if len(w) else None for w in (previous, recent)]
-    if min(len(previous), len(recent)) < max(min_games, 2):  # a variance needs 2 games
-        return PlateauCheck(boundary_step, len(previous), len(recent), *means, None, None, None)
-    scale = max(abs(means[0]), PLATEAU_SCORE_FLOOR)
-    improvement = (means[1] - means[0]) / scale
-    upper_bound = welch_upper_bound(previous, recent, PLATEAU_CONFIDENCE) / scale
-    return PlateauCheck(boundary_step, len(previous), len(recent), *means, improvement, upper_bound,
-                        bool(upper_bound < min_improvement))
-
-
-def plateau_reached(checks: list[dict]) -> bool:
-    """A plateau: the last two checks (at adjacent boundaries) both passed; a check that did not count breaks it."""
-    return len(checks) >= 2 and checks[-1]["passed"] is True and checks[-2]["passed"] is True
-
-
-def check_boundaries(previous_step: int, global_step: int, window_steps: int) -> list[int]:
-    """The window boundaries (multiples of window_steps) in (previous_step, global_step] at which a check can run:
-    from 2 windows on, the first with a previous window."""
-    first = max(previous_step // window_steps + 1, 2) * window_steps
-    return list(range(first, global_step + 1, window_steps))
-
-
-def plateau_step(game_steps: list[int], game_scores: list[float], last_step: int, window_steps: int,
-                 min_games: int, min_improvement: float) -> int | None:
-    """The first boundary at which the rule declares a plateau over a whole run's games (None: it does not
-    within last_step), the trainer's rule replayed offline, as on synthetic curves in the tests."""
-    checks = []
-    for boundary in check_boundaries(0, last_step, window_steps):
-        checks.append(asdict(plateau_check(game_steps, game_scores, boundary, window_steps, min_games,
-                                           min_improvement)))
-        if plateau_reached(checks):
-            return boundary
-    return None
-
-
-# ----- stage inputs and resume: what may be combined ----------------------------------------------------------------
-# flags a resume may change: how long the run goes on, where it reports, how it runs; not what it learns
-RESUME_MAY_CHANGE = ("total_timesteps", "wandb_mode", "wandb_project", "wandb_entity", "wandb_group",
-                     "wandb_job_type", "save_every_updates", "stop_on_plateau", "plateau_window_steps",
-                     "plateau_min_improvement", "plateau_min_games", "candidate_every_steps", "torch_threads",
-                     "cuda", "device")
-# a flag's value before it existed: a checkpoint written by an older trainer resumes the way it ran (its
-# continued runs started a fresh Adam and beta)
-VALUE_BEFORE_THE_FLAG = {"kl_adaptation": "eq2.32", "reset_optimizer": True}
-
-
-def flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def same_value(a, b) -> bool:
-    # a checkpoint or args.json may hold a tuple flag as a list
-    return (list(a) if isinstance(a, (list, tuple)) else a) == (list(b) if isinstance(b, (list, tuple)) else b)
-
-
-def resume_args(given: Args, saved: dict) -> Args:
-    """The interrupted run's args with the command line's changes. A flag counts as given when its value differs
-    from Args()'s default and from the run's; only RESUME_MAY_CHANGE may differ, any other is refused."""
-    defaults = asdict(Args())
-    unknown = sorted(set(saved) - set(defaults))
-    if unknown:
-        raise SystemExit(f"error: --resume {given.resume}: field 'args.{unknown[0]}' is not a flag of this "
-                         f"trainer, expected a checkpoint written by ppo_pnn_memento.py")
-    run = {**defaults, **VALUE_BEFORE_THE_FLAG, **saved}
-    for name, value in asdict(given).items():
-        if name == "resume" or same_value(value, defaults[name]) or same_value(value, run[name]):
-            continue
-        if name not in RESUME_MAY_CHANGE:
-            raise SystemExit(f"error: --resume {given.resume}: {flag(name)} is {value!r}, the run has {run[name]!r} "
-                             f"(field 'args.{name}'); a resume may change only "
-                             f"{', '.join(flag(n) for n in RESUME_MAY_CHANGE)} (start a new run for the rest)")
-        run[name] = value
-    return Args(**{**run, "resume": given.resume})
-
-
-def lineage_sha256s(checkpoint_sha256: str, ckpt: dict) -> list[str]:
-    """sha256 of a checkpoint and of every parent checkpoint its lineage names, nearest first."""
-    shas, lineage = [checkpoint_sha256], ckpt.get("lineage")
-    while isinstance(lineage, dict):
-        if lineage.get("parent_checkpoint_sha256"):
-            shas.append(lineage["parent_checkpoint_sha256"])
-        lineage = lineage.get("parent_lineage")
-    return shas
-
-
-def foreign_buffer_reason(provenance: dict, ckpt: dict, checkpoint_sha256: str) -> str | None:
-    """Why a Memento buffer is not the previous stage's output for this checkpoint (None: it is). Sec. 3.3.1: the
-    buffer holds where the checkpoint's last column plateaued, so it is made from that checkpoint (or one in its
-    lineage, e.g. the base a continued run started from) with its last column."""
-    made_from = provenance.get("checkpoint_sha256")
-    if made_from not in lineage_sha256s(checkpoint_sha256, ckpt):
-        return (f"field 'provenance.checkpoint_sha256' is {str(made_from)[:12]}..., expected "
-                f"{checkpoint_sha256[:12]}... (the checkpoint's sha256) or a parent checkpoint in its lineage")
-    last_column = ckpt["model"]["architecture"]["num_columns"]
-    if provenance.get("column") != last_column:
-        return (f"field 'provenance.column' is {provenance.get('column')}, expected {last_column} "
-                f"(the checkpoint's last column)")
-    return None
-
-
-MODES_WITH_A_NEW_COLUMN = ("memento_pnn", "pnn_normal")
-
-
-def stage_mode(init_checkpoint: str | None, memento_buffer: str | None, add_column: bool | None) -> str:
-    """The mode the stage flags choose; --add-column unset adds a column with a Memento buffer and not without."""
-    if not init_checkpoint:  # a fresh network: on the normal game, or on the Memento env (the no-laterals control)
-        return "fresh_memento" if memento_buffer else "base"
-    adds_a_column = bool(memento_buffer) if add_column is None else add_column
-    if memento_buffer:
-        return "memento_pnn" if adds_a_column else "memento"
-    return "pnn_normal" if adds_a_column else "continued_base"
-
-
-def mode_of_checkpoint(ckpt: dict) -> str:
-    """The mode a checkpoint's run was started in (one written before "mode" was stored: by its old flags, when
-    --add-column defaulted to True and mattered only with a buffer)."""
-    if ckpt.get("mode"):
-        return ckpt["mode"]
-    a = ckpt.get("args", {})
-    return (("fresh_memento" if a.get("memento_buffer") else "base") if not a.get("init_checkpoint")
-            else "continued_base" if not a.get("memento_buffer")
-            else "memento_pnn" if a.get("add_column", True) else "memento")
-
-
-def check_plateau_flags(args: Args) -> None:
-    if args.plateau_window_steps <= 0:
-        raise SystemExit(f"error: --plateau-window-steps {args.plateau_window_steps}: expected a positive number "
-                         f"of agent steps")
-    if args.plateau_min_games is not None and args.plateau_min_games < 2:
-        raise SystemExit(f"error: --plateau-min-games {args.plateau_min_games}: expected at least 2 (a window's "
-                         f"variance needs 2 games)")
-
-
-def continued_optimizer_state(parent: dict, model: PNN, where: str) -> dict:
-    """The parent checkpoint's Adam state, checked to belong to `model`'s trainable column parameter by
-    parameter (count and shapes), so that a continued run continues it."""
-    saved = parent.get("optimizer")
-    hint = "--reset-optimizer starts a fresh Adam and beta instead"
-    if not isinstance(saved, dict) or not {"state", "param_groups"} <= saved.keys():
-        raise SystemExit(f"error: --init-checkpoint {where}: field 'optimizer' missing or incomplete, expected the "
-                         f"Adam state of its last column ({hint})")
-    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
-    ids = [i for group in saved["param_groups"] for i in group["params"]]
-    if len(ids) != len(named):
-        raise SystemExit(f"error: --init-checkpoint {where}: field 'optimizer.param_groups' holds {len(ids)} "
-                         f"parameters, expected {len(named)} (its last column's) ({hint})")
-    for i, (name, p) in zip(ids, named):
-        for key, value in saved["state"].get(i, {}).items():
-            if key != "step" and tuple(value.shape) != tuple(p.shape):
-                raise SystemExit(f"error: --init-checkpoint {where}: field 'optimizer.state.{i}.{key}' has shape "
-                                 f"{list(value.shape)}, expected {list(p.shape)} (parameter {name}) ({hint})")
-    return saved
-
-
-def continued_kl_coeff(parent: dict, where: str) -> float:
-    """The parent's beta after its last update (the KL penalty's coefficient the continued run starts from)."""
-    kl_coeff = parent.get("kl_coeff", (parent.get("train_state") or {}).get("kl_coeff"))
-    if not isinstance(kl_coeff, (int, float)) or not math.isfinite(kl_coeff) or kl_coeff < 0:
-        raise SystemExit(f"error: --init-checkpoint {where}: field 'kl_coeff' is {kl_coeff!r}, expected the "
-                         f"non-negative beta of its last update (--reset-optimizer uses --kl-coeff instead)")
-    return float(kl_coeff)
-
-
-def budget_line(total_timesteps: int, batch_size: int) -> str | None:
-    """What runs of a --total-timesteps that is not a multiple of the batch (None when it is)."""
-    if total_timesteps % batch_size == 0:
-        return None
-    run = total_timesteps // batch_size * batch_size
-    return (f"{run:,} of {total_timesteps:,} agent steps: the budget rounds down to whole updates of "
-            f"{batch_size:,} (--total-timesteps, --num-envs x --num-steps)")
-
-
-def candidate_name(global_step: int) -> str:
-    return f"candidates/step_{global_step:09d}.pt"
-
-
-def drop_candidates_after(run_dir: Path, global_step: int, kept: list[dict]) -> list[str]:
-    """Delete the candidate checkpoints past `global_step` that the resumed state does not list: the updates
-    after it run again and write them again (as their metrics records). Returns the deleted names."""
-    listed = {c["path"] for c in kept}
-    dropped = []
-    for path in sorted((run_dir / "candidates").glob("step_*.pt")):
-        name = f"candidates/{path.name}"
-        try:
-            step = int(path.stem.removeprefix("step_"))
-        except ValueError:  # not one of ours
-            continue
-        if name not in listed and step > global_step:
-            path.unlink()
-            dropped.append(name)
-    return dropped
-
-
-def check_resume_inputs(resume: str, lineage: dict) -> None:
-    """A resumed run trains on the files it started from: its buffer (and its parent checkpoint, where it is still
-    there) must have the sha256 its lineage recorded, else the run would continue on other data."""
-    for key in ("memento_buffer", "parent_checkpoint"):
-        path, recorded = lineage.get(key), lineage.get(f"{key}_sha256")
-        if not path or not recorded or (key == "parent_checkpoint" and not Path(path).is_file()):
-            continue
-        if not Path(path).is_file():
-            raise SystemExit(f"error: --resume {resume}: field 'lineage.{key}' is {path}, which is missing; expected "
-                             f"the file the run started from")
-        if sha256_file(path) != recorded:
-            raise SystemExit(f"error: --resume {resume}: {path} has another sha256 than field 'lineage.{key}_sha256' "
-                             f"({recorded[:12]}...), expected the file the run started from (start a new run to use it)")
-
-
-def drop_records_after(path: Path, global_step: int) -> int:
-    """Keep the metrics.jsonl records up to `global_step`, the checkpoint a resume starts from (atomic rewrite):
-    the updates after it are run again, so their records would appear twice. Returns how many were dropped."""
-    if not path.exists():
-        return 0
-    lines = path.read_text().splitlines()
-    kept = []
-    for line in lines:
-        try:
-            if json.loads(line)["global_step"] <= global_step:
-                kept.append(line)
-        except (json.JSONDecodeError, KeyError, TypeError):  # a line torn by a kill: dropped
-            pass
-    if len(kept) < len(lines):
-        atomic_write(path, lambda f: f.write("".join(line + "\n" for line in kept).encode()))
-    return len(lines) - len(kept)
-
-
-# ----- run bookkeeping ----------------------------------------------------------------------------------------------
-class StopFlag:
-    """First Ctrl-C (or SIGTERM, e.g. SLURM preemption) stops after the current update and writes latest.pt;
-    a second one aborts at once, and latest.pt stays the last one written at the end of an update. Under torchrun a
-    second SIGTERM does not abort: SLURM signals the workers and torchrun forwards the same signal to them."""
-
-    def __init__(self, repeated_sigterm_aborts: bool = True):
-        self.requested = False
-        self.repeated_sigterm_aborts = repeated_sigterm_aborts
-        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def _handle(self, signum, frame):
-        if self.requested and (signum == signal.SIGINT or self.repeated_sigterm_aborts):
-            raise KeyboardInterrupt
-        if self.requested:
-            return
-        self.requested = True
-        print("\nstop requested: finishing this update and writing latest.pt (Ctrl-C again to abort)",
-              file=sys.stderr, flush=True)
-
-    def restore(self):
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)
-
-
-def stop_agreed(stop: StopFlag, ranks: Ranks) -> bool:
-    """Whether to stop before the next update, the same on every rank (a signal may reach one rank first)."""
-    stop.requested = any_rank(ranks, stop.requested)
-    return stop.requested
-
-
-class MetricsLog:
-    """metrics.jsonl for scripts and tests, and the same records in wandb (x axis: global_step); path None: the
-    ranks other than 0, which write nothing."""
-
-    def __init__(self, path: Path | None, wandb_run):
-        self.file = open(path, "a", buffering=1) if path is not None else None
-        self.wandb_run = wandb_run
-
-    def log(self, global_step: int, metrics: dict) -> None:
-        if self.file is not None:
-            self.file.write(json.dumps({"global_step": global_step, **metrics}) + "\n")
-        if self.wandb_run is not None:
-            self.wandb_run.log({"global_step": global_step, **metrics})
-
-    def close(self) -> None:
-        if self.file is not None:
-            self.file.close()
-
-
-ETA_WINDOW_UPDATES = 10  # the ETA uses the mean time of this many recent updates, not the noisy last one
-
-
-def format_duration(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    hours, rest = divmod(int(seconds), 3600)
-    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
-
-
-def env_states_to_checkpoint(states: list[dict]) -> list[dict]:
-    # checkpoints load with weights_only=True: numpy arrays travel as tensors
-    return [{k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
-             for k, v in s.items()} for s in states]
-
-
-def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
-    return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in s.items()} for s in states]
-
 
 # ----- speed only: the same results, sooner -------------------------------------------------------------------------
 def keep_freed_memory() -> None:
@@ -642,116 +307,7 @@ def ppo_loss(model: PNN, batch: RolloutBatch, rows: torch.Tensor, kl_coeff: floa
 
 
 
-# ----- device and the torchrun split --------------------------------------------------------------------------------
-def training_device(args: Args, ranks: Ranks) -> torch.device:
-    """--device with CleanRL's --cuda: auto is cuda when there is a GPU and --cuda, else cpu."""
-    if args.device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    try:
-        device = torch.device(args.device)
-    except RuntimeError:
-        raise SystemExit(f"error: --device {args.device!r}: expected auto, cpu, cuda or cuda:N") from None
-    if device.type not in ("cpu", "cuda"):
-        raise SystemExit(f"error: --device {args.device!r}: expected auto, cpu, cuda or cuda:N")
-    if device.type == "cuda" and not args.cuda:
-        raise SystemExit(f"error: --device {args.device} contradicts --no-cuda (which is --device cpu)")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise SystemExit(f"error: --device {args.device}: CUDA is not available on this machine")
-    if device.index is not None and ranks.distributed:
-        raise SystemExit(f"error: --device {args.device} under torchrun: each process takes the GPU of its "
-                         f"LOCAL_RANK, expected --device cuda (or auto)")
-    return device
-
-
-def check_split(args: Args, ranks: Ranks) -> None:
-    """--num-envs is the global count: each rank steps num_envs / world_size of them, and each rank's share of
-    a minibatch is minibatch_size / world_size rows, so the batch and minibatch mean what they mean in one process."""
-    if args.num_envs % ranks.world_size:
-        raise SystemExit(f"error: --num-envs {args.num_envs} is the number of envs over all {ranks.world_size} "
-                         f"torchrun processes and must divide by {ranks.world_size} (WORLD_SIZE)")
-    local_batch = args.num_envs // ranks.world_size * args.num_steps
-    if local_batch % args.num_minibatches:
-        raise SystemExit(f"error: --num-minibatches {args.num_minibatches} must divide each torchrun process's batch "
-                         f"of {args.num_envs // ranks.world_size} envs x {args.num_steps} steps = {local_batch} "
-                         f"(--num-envs {args.num_envs} over WORLD_SIZE {ranks.world_size})")
-
-
-
-# ----- setup: stage inputs, process, envs, model, run folder --------------------------------------------------------
-@dataclass
-class Stage:
-    """What the flags (or the resumed run) ask for, checked against each other before anything is built."""
-    args: Args  # with a resume's saved flags and --add-column resolved
-    mode: str  # base, continued_base, memento_pnn, memento, pnn_normal or fresh_memento
-    env_id: str
-    resume_ckpt: dict | None  # --resume's latest.pt
-    parent: dict | None  # --init-checkpoint's checkpoint (a new stage; a resume was checked when its run started)
-    parent_sha256: str | None
-    source_env: dict | None  # the env the checkpoint (resumed or parent) was trained on
-    buffer_sha256: str | None
-    foreign_buffer: bool | None  # the buffer was not made from the parent (--allow-foreign-buffer)
-    optimizer_start: str  # new, continued (the parent's Adam state and beta) or reset (--reset-optimizer)
-
-
-def stage_inputs(args: Args, ranks: Ranks) -> Stage:
-    """The resumed run's flags, the parent checkpoint and the Memento buffer, refused (one-line SystemExit) when they
-    disagree with each other, the env id or the torchrun split."""
-    resume_ckpt = None
-    if args.resume:  # the interrupted run's args, with the changes a resume may make
-        resume_ckpt = load_checkpoint(args.resume)
-        args = resume_args(args, resume_ckpt["args"])
-        saved_world_size = resume_ckpt.get("world_size", 1)
-        if saved_world_size != ranks.world_size:  # env states and RNG streams are per rank
-            raise SystemExit(f"error: --resume {args.resume}: field 'world_size' is {saved_world_size}, this run has "
-                             f"{ranks.world_size} process(es) (WORLD_SIZE); resume with the run's torchrun "
-                             f"--nnodes x --nproc-per-node = {saved_world_size}")
-        check_resume_inputs(args.resume, resume_ckpt.get("lineage") or {})
-    check_split(args, ranks)
-    check_plateau_flags(args)
-
-    # the parent checkpoint and the Memento buffer must agree with each other and the env id
-    parent = load_checkpoint(args.init_checkpoint) if args.init_checkpoint and resume_ckpt is None else None
-    if parent is not None and "env" not in parent:
-        raise SystemExit(f"error: {args.init_checkpoint}: field 'env' missing, expected the game it was trained on")
-    source_env = resume_ckpt["env"] if resume_ckpt is not None else parent["env"] if parent is not None else None
-    env_id = args.env_id or (source_env["env_id"] if source_env else "BreakoutNoFrameskip-v4")
-    if source_env is not None and source_env["env_id"] != env_id:
-        raise SystemExit(f"error: {args.resume or args.init_checkpoint}: field 'env.env_id' is "
-                         f"{source_env['env_id']}, expected {env_id} (--env-id)")
-    buffer_sha256 = foreign_buffer = None
-    parent_sha256 = sha256_file(args.init_checkpoint) if parent is not None else None
-    if args.memento_buffer:
-        # a fresh network on the Memento env (no --init-checkpoint) takes the game from the buffer itself
-        buffer = MementoBuffer.load(args.memento_buffer, expect_env_info=source_env)  # one-line BufferError if not
-        if source_env is None:
-            source_env = {k: buffer.metadata.get(k) for k in ("env_id", "num_actions", "preprocessing")}
-            if args.env_id and args.env_id != source_env.get("env_id"):
-                raise SystemExit(f"error: --memento-buffer {args.memento_buffer}: field 'metadata.env_id' is "
-                                 f"{source_env.get('env_id')}, expected {args.env_id} (--env-id)")
-            env_id = source_env.get("env_id") or env_id
-        buffer_sha256 = sha256_file(args.memento_buffer)
-        if parent is not None:  # a new stage (a resume was checked when its run started)
-            reason = foreign_buffer_reason(buffer.metadata.get("provenance") or {}, parent, parent_sha256)
-            if reason is not None and not args.allow_foreign_buffer:
-                raise SystemExit(f"error: --memento-buffer {args.memento_buffer} was not made from --init-checkpoint "
-                                 f"{args.init_checkpoint}: {reason} (--allow-foreign-buffer uses it anyway)")
-            foreign_buffer = reason is not None
-    if resume_ckpt is not None:  # the mode the run started in, whatever the flags' defaults are now
-        mode = mode_of_checkpoint(resume_ckpt)
-    elif args.add_column is not None and not args.init_checkpoint:
-        raise SystemExit(f"error: {'--add-column' if args.add_column else '--no-add-column'} needs "
-                         f"--init-checkpoint (the columns to add to or to continue)")
-    else:
-        mode = stage_mode(args.init_checkpoint, args.memento_buffer, args.add_column)
-    # args.json and the checkpoints hold what --add-column resolved to (None: a base run, no column to add)
-    args = replace(args, add_column=None if mode in ("base", "fresh_memento") else mode in MODES_WITH_A_NEW_COLUMN)
-    # a fresh Adam and beta = --kl-coeff, or the parent's when its last column keeps training (issue 20.4)
-    optimizer_start = ("new" if resume_ckpt is not None or mode not in ("continued_base", "memento")
-                       else "reset" if args.reset_optimizer else "continued")
-    return Stage(args, mode, env_id, resume_ckpt, parent, parent_sha256, source_env, buffer_sha256, foreign_buffer,
-                 optimizer_start)
-
-
+# ----- setup: process, envs, model (stage inputs and the run folder: run_bookkeeping.py) ----------------------------
 def seed_and_place(args: Args, ranks: Ranks) -> tuple[Ranks, torch.device]:
     """Seed python, numpy and torch (each rank its own stream; one process: --seed), pick the device and, under
     torchrun, join the process group."""
@@ -768,7 +324,7 @@ def seed_and_place(args: Args, ranks: Ranks) -> tuple[Ranks, torch.device]:
 
 
 def make_envs(args: Args, env_id: str, ranks: Ranks):
-    """This rank's envs (memento_env.make_vector_env: the game's backend, with the Memento resets of
+    """This rank's envs (game_backends.make_vector_env: the game's backend, with the Memento resets of
     --memento-buffer)."""
     num_envs = args.num_envs // ranks.world_size
     # MinAtar's benchmark settings go only to MinAtar ids (an Atari env takes no such arguments)
@@ -825,70 +381,6 @@ def new_lineage(stage: Stage, kl_coeff: float) -> dict:
             "parent_lineage": stage.parent.get("lineage") if stage.parent else None}
 
 
-def new_train_state(kl_coeff: float) -> dict:
-    """The run's state that the checkpoints keep (train_state). game_steps/game_scores: every finished game (the
-    plateau rule's input, kept whole so that a resume with another --plateau-window-steps still has it);
-    plateau_checks: PlateauCheck dicts; candidates: the candidate checkpoints written."""
-    return {"global_step": 0, "update": 0, "kl_coeff": kl_coeff, "best_score": -math.inf,
-            "best_update": None, "plateau_step": None, "recent_scores": [], "game_steps": [], "game_scores": [],
-            "plateau_checks": [], "candidates": [], "wandb_id": None, "episodes": 0}
-
-
-def resume_run(stage: Stage, ranks: Ranks, optimizer: torch.optim.Adam, state: dict) -> tuple[Path, dict]:
-    """Continue the resumed run in place: its Adam, state, lineage and torch RNG; its metrics records and candidate
-    checkpoints past latest.pt are dropped (the updates after it run again). Returns (run folder, lineage)."""
-    args, ckpt = stage.args, stage.resume_ckpt
-    run_dir = Path(args.resume).parent
-    optimizer.load_state_dict(ckpt["optimizer"])
-    state.update(ckpt["train_state"])
-    rng = ckpt["rng"]
-    torch.set_rng_state(rng["torch_per_rank"][ranks.rank] if ranks.distributed else rng["torch"])
-    # the updates after the checkpoint are run again: their records (a crash's) must not appear twice
-    dropped = drop_records_after(run_dir / "metrics.jsonl", state["global_step"]) if ranks.is_main else 0
-    if dropped:
-        print(f"resume: dropped {dropped} metrics.jsonl records past step {state['global_step']:,} "
-              f"(written after {args.resume})", flush=True)
-    # and the candidate checkpoints those updates wrote: they are written again, each listed once
-    gone = drop_candidates_after(run_dir, state["global_step"], state["candidates"]) if ranks.is_main else []
-    if gone:
-        print(f"resume: deleted {len(gone)} candidate checkpoint(s) past step {state['global_step']:,} "
-              f"({', '.join(gone)}; written after {args.resume}, written again)", flush=True)
-    return run_dir, ckpt["lineage"]
-
-
-def new_run_dir(args: Args, env_id: str, ranks: Ranks) -> Path:
-    """runs/<run name>, made by rank 0; refused when it exists."""
-    # rank 0's name for all ranks: the default one holds the time, which differs between processes
-    run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_name = all_gather(ranks, run_name)[0]
-    run_dir = Path("runs") / run_name
-    if any_rank(ranks, run_dir.exists()):  # every rank looked before rank 0 makes it
-        raise SystemExit(f"error: {run_dir}: run folder exists already (--resume {run_dir}/latest.pt "
-                         f"continues it; --run-name picks another)")
-    if ranks.is_main:
-        run_dir.mkdir(parents=True)
-    return run_dir
-
-
-def start_wandb(stage: Stage, ranks: Ranks, run_dir: Path, state: dict, column: int, lineage: dict, env_info: dict):
-    """Rank 0's wandb run (the resumed run's id, if any; x axis global_step); None on the other ranks."""
-    if not ranks.is_main:
-        return None
-    import wandb
-
-    args = stage.args
-    wandb_run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, name=run_dir.name,
-                           group=args.wandb_group, job_type=args.wandb_job_type,
-                           dir=str(run_dir), mode=args.wandb_mode, id=state["wandb_id"], resume="allow",
-                           config={**asdict(args), "mode": stage.mode, "column": column, "lineage": lineage,
-                                   "env_info": env_info, "world_size": ranks.world_size},
-                           settings=wandb.Settings(quiet=True))
-    state["wandb_id"] = wandb_run.id
-    wandb_run.define_metric("global_step")
-    wandb_run.define_metric("*", step_metric="global_step")
-    return wandb_run
-
-
 @dataclass
 class Run:
     """One training run's parts, built once by start_run and shared by the phases of every update."""
@@ -897,7 +389,7 @@ class Run:
     env_id: str
     ranks: Ranks
     device: torch.device
-    envs: object  # memento_env.make_vector_env's vector env
+    envs: object  # game_backends.make_vector_env's vector env
     model: PNN
     optimizer: torch.optim.Adam
     trainable: list[torch.nn.Parameter]  # the last column's parameters, the ones Adam steps
@@ -949,51 +441,6 @@ def start_run(stage: Stage, ranks: Ranks, device: torch.device, envs) -> Run:
                list(model.trainable_parameters()), frozen_columns, lineage, run_dir, state,
                collections.deque(state["recent_scores"], maxlen=args.score_window_episodes), metrics, wandb_run,
                latest_update=state["update"] if stage.resume_ckpt is not None else None)
-
-
-def announce(run: Run, stage: Stage) -> None:
-    """The run's first lines: mode, game, column, updates, run folder, and what it does with the parent's Adam."""
-    args, kl_coeff = run.args, run.lineage["kl_coeff_start"]
-    run.log(f"{run.mode} | {run.env_id} | column {run.column}/{run.model.num_columns} | {run.num_updates} updates "
-            f"of {args.batch_size} steps | run dir {run.run_dir}"
-            + (f" | {run.ranks.world_size} processes of {run.num_envs} envs" if run.ranks.distributed else ""),
-            flush=True)
-    if budget_line(args.total_timesteps, args.batch_size):
-        run.log(budget_line(args.total_timesteps, args.batch_size), flush=True)
-    if stage.optimizer_start == "continued":
-        run.log(f"continuing the Adam state and beta {kl_coeff:.3g} of {args.init_checkpoint} (--reset-optimizer "
-                f"starts fresh ones)", flush=True)
-    elif stage.optimizer_start == "reset":
-        run.log(f"--reset-optimizer: a fresh Adam and beta {kl_coeff:.3g} (--kl-coeff), not "
-                f"{args.init_checkpoint}'s", flush=True)
-
-
-def save(run: Run, name: str) -> None:
-    """runs/<run>/<name>: model, Adam, beta, the run state and torch RNG of every rank, and for latest.pt the games
-    in progress, so that a resume continues exactly."""
-    state = run.state
-    state["recent_scores"] = list(run.recent_scores)
-    env_states = None
-    if name == "latest.pt" and hasattr(run.envs, "clone_states"):
-        try:
-            env_states = env_states_to_checkpoint(run.envs.clone_states(list(range(run.num_envs))))
-        except Exception as e:  # e.g. workers gone after a crash: still write the model
-            print(f"warning: env states not saved ({e}); a resume starts new games", file=sys.stderr)
-    rng = {"torch": torch.get_rng_state()}
-    if run.ranks.distributed:  # every rank's games and RNG stream, so that a resume continues exactly
-        gathered = all_gather(run.ranks, (env_states, rng["torch"], parameters_sha256(run.trainable)))
-        if len({digest for _, _, digest in gathered}) > 1:
-            raise RuntimeError(f"the torchrun ranks' parameters differ at update {state['update']} (sha256 "
-                               f"{', '.join(d[:12] for _, _, d in gathered)}): a bug, not saved")
-        env_states = None if any(e is None for e, _, _ in gathered) else [s for e, _, _ in gathered for s in e]
-        rng["torch_per_rank"] = [r for _, r, _ in gathered]
-    if run.ranks.is_main:
-        save_checkpoint(run.run_dir / name, run.model, env=run.envs.env_info, column=run.column, mode=run.mode,
-                        args=asdict(run.args), optimizer=run.optimizer.state_dict(), kl_coeff=state["kl_coeff"],
-                        global_step=state["global_step"], update=state["update"], train_state=dict(state),
-                        rng=rng, lineage=run.lineage, env_states=env_states, world_size=run.ranks.world_size)
-    if name == "latest.pt":
-        run.latest_update = state["update"]
 
 
 # ----- one update: rollout, GAE, PPO epochs -------------------------------------------------------------------------
@@ -1215,34 +662,6 @@ def progress_line(run: Run, smoothed: float | None, sps: int, measured_kl: float
             f"kl {measured_kl:.4f} beta {kl_coeff_used:.3g} | ETA {format_duration(eta_seconds)}")
 
 
-def finish(run: Run, stop: StopFlag, losses: dict, session_steps: int, session_seconds: float) -> dict:
-    """The run's summary (train()'s return value) and its closing line."""
-    args, state, run_dir = run.args, run.state, run.run_dir
-    frozen_unchanged = all(
-        all(torch.equal(v, run.frozen_columns[c][k]) for k, v in run.model.columns[c].state_dict().items())
-        for c in range(len(run.frozen_columns)))
-    summary = {"run_dir": str(run_dir), "mode": run.mode, "column": run.column, "global_step": state["global_step"],
-               "updates": state["update"], "best_score": state["best_score"], "best_update": state["best_update"],
-               "plateau_step": state["plateau_step"], "frozen_columns_unchanged": frozen_unchanged,
-               "candidates": [str(run_dir / c["path"]) for c in state["candidates"]],
-               # a stop on the plateau (--stop-on-plateau) is a finished run, not an interruption
-               "interrupted": (stop.requested and state["update"] < run.num_updates
-                               and not (args.stop_on_plateau and state["plateau_step"] is not None)),
-               **losses}
-    best = (f"best smoothed game score {state['best_score']:.1f} at update {state['best_update']} -> "
-            f"{run_dir / 'best.pt'}" if state["best_update"] is not None else
-            f"no best.pt (it needs {args.score_window_episodes} finished games, --score-window-episodes)")
-    run.log(f"\n{'interrupted' if summary['interrupted'] else 'done'}: {run.mode}, column {run.column} of "
-            f"{run.env_id}; this session {session_steps:,} agent steps in {format_duration(session_seconds)}; "
-            f"run total {state['global_step']:,} of {args.total_timesteps:,} agent steps; {best}; latest -> "
-            f"{run_dir / 'latest.pt'}"
-            + ("" if frozen_unchanged else " (WARNING: frozen columns changed)")
-            + (f"\ncurves: wandb leet {run_dir / 'wandb'}" if args.wandb_mode != "disabled" else
-               f"\ncurves: {run_dir / 'metrics.jsonl'} (wandb disabled)")
-            + "; tables and Fig. 4.3 of several runs: python report.py <pipeline or run folders>", flush=True)
-    return summary
-
-
 # ----- training -----------------------------------------------------------------------------------------------------
 def train(args: Args) -> dict:
     """Train the run the flags describe (or continue --resume's) and return its summary."""
@@ -1337,7 +756,8 @@ HELP_SECTIONS = {"exp_name": ("run", "Run, logging and hardware"),
 HELP_UNSET = {"run_name": "{env_id}__{exp_name}__{seed}__{unix time}, as CleanRL",
               "wandb_entity": "your wandb default entity", "wandb_group": "none", "wandb_job_type": "none",
               "env_id": "the checkpoint's (or the buffer's) game, else BreakoutNoFrameskip-v4",
-              "init_checkpoint": "none: a fresh network (the base agent, or fresh Memento with --memento-buffer)", "memento_buffer": "none: the normal game",
+              "init_checkpoint": "none: a fresh network (the base agent, or fresh Memento with --memento-buffer)",
+              "memento_buffer": "none: the normal game",
               "resume": "none: a new run", "max_grad_norm": "off, as in the thesis",
               "add_column": "yes with --memento-buffer (Memento-PNN), no without (base final)",
               "plateau_min_games": "--score-window-episodes"}

@@ -162,3 +162,37 @@ def leave_ranks(ranks: Ranks) -> None:
         import torch.distributed as dist
 
         dist.destroy_process_group()
+
+
+# ----- the trainer's device and its torchrun split (args: the trainer's Args) -----------------------------------------
+def training_device(args, ranks: Ranks) -> torch.device:
+    """--device with CleanRL's --cuda: auto is cuda when there is a GPU and --cuda, else cpu."""
+    if args.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    try:
+        device = torch.device(args.device)
+    except RuntimeError:
+        raise SystemExit(f"error: --device {args.device!r}: expected auto, cpu, cuda or cuda:N") from None
+    if device.type not in ("cpu", "cuda"):
+        raise SystemExit(f"error: --device {args.device!r}: expected auto, cpu, cuda or cuda:N")
+    if device.type == "cuda" and not args.cuda:
+        raise SystemExit(f"error: --device {args.device} contradicts --no-cuda (which is --device cpu)")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"error: --device {args.device}: CUDA is not available on this machine")
+    if device.index is not None and ranks.distributed:
+        raise SystemExit(f"error: --device {args.device} under torchrun: each process takes the GPU of its "
+                         f"LOCAL_RANK, expected --device cuda (or auto)")
+    return device
+
+
+def check_split(args, ranks: Ranks) -> None:
+    """--num-envs is the global count: each rank steps num_envs / world_size of them, and each rank's share of
+    a minibatch is minibatch_size / world_size rows, so the batch and minibatch mean what they mean in one process."""
+    if args.num_envs % ranks.world_size:
+        raise SystemExit(f"error: --num-envs {args.num_envs} is the number of envs over all {ranks.world_size} "
+                         f"torchrun processes and must divide by {ranks.world_size} (WORLD_SIZE)")
+    local_batch = args.num_envs // ranks.world_size * args.num_steps
+    if local_batch % args.num_minibatches:
+        raise SystemExit(f"error: --num-minibatches {args.num_minibatches} must divide each torchrun process's batch "
+                         f"of {args.num_envs // ranks.world_size} envs x {args.num_steps} steps = {local_batch} "
+                         f"(--num-envs {args.num_envs} over WORLD_SIZE {ranks.world_size})")

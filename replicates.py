@@ -8,9 +8,9 @@ A replicate is one base seed: its run to a plateau, its checkpoint (chosen by in
 stage-2 buffer, and every compared agent trained once from them. Every agent of every replicate plays the same
 whole games (one whole-game seed, game j from the same start and random stream), so the scores form one
 (replicates x games) matrix per agent and the statistics resample replicates and game indices together, the same
-indices for every agent (stats.py, shared_games). Reads <folder>/replicates_sweep.json and each replicate's pipeline.json,
-whole_games.json (--context 3: whole_games_c3.json, and context 2's Memento-PNN as memento_pnn_score_c2, the
-agent one column fewer) and run folders; writes into --out (--context 3: replicates_c3.*):
+indices for every agent (stats.py, shared_games). Reads <folder>/replicates_sweep.json and each replicate's
+pipeline.json, whole_games.json (--context 3: whole_games_c3.json, and context 2's Memento-PNN as
+memento_pnn_score_c2, the agent one column fewer) and run folders; writes into --out (--context 3: replicates_c3.*):
   replicates.md      the bases (plateau, checkpoint, budget), the agents, the paired differences and the verdict
   replicates.json    every number of the tables, with the commit(s) and seeds they come from
   replicates.png     per agent: mean with its 95% CI and each replicate's mean; the ECDF of the game scores
@@ -29,6 +29,7 @@ import numpy as np
 import tyro
 
 import stats
+from whole_games_report import draw_means_and_ecdfs
 
 # the whole-game agents in table order, and the controls Memento-PNN (score selector) is compared with
 AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "fresh_memento_score",
@@ -132,6 +133,9 @@ def read_replicates(folder: Path, context: int = 2) -> list[dict]:
                 r["scores"][previous_pnn(context)] = np.asarray(a["seeds"][str(seed)], float)
                 if (a.get("column_shares") or {}).get(str(seed)):
                     r["shares"][previous_pnn(context)] = a["column_shares"][str(seed)]
+                if "base_checkpoint" in earlier["agents"] and "base_checkpoint" not in r["scores"]:  # C, the same
+                    r["scores"]["base_checkpoint"] = np.asarray(
+                        earlier["agents"]["base_checkpoint"]["seeds"][str(seed)], float)
         replicates.append(r)
     return replicates
 
@@ -254,6 +258,10 @@ def markdown(result: dict) -> str:
         status = r["status"] if r["status"] != "left_out" else "left out: no plateau"
         md.append(f"| {r['seed']} | {status} | {steps(r['plateau_step'])} | {r['checkpoint'] or '—'} | "
                   f"{steps(r['checkpoint_agent_steps'])} | {sel_text} | {steps(r['budget'])} | {ratio} |")
+    if context >= 3:
+        md.append(f"\nThe budget is per context: each context's runs train it again, so an agent of context {context} "
+                  f"has trained {context - 1}x it after the base checkpoint (Memento-PNN's column k and every control "
+                  f"alike); memento_pnn_score_c{context - 1} is Memento-PNN with one column fewer, on the same games.")
     if not agents:
         md.append("\nNo replicate has whole games yet.")
         return "\n".join(md) + "\n"
@@ -296,21 +304,10 @@ def plot(path: Path, result: dict, matrices: dict[str, np.ndarray]) -> None:
 
     agents = list(result["agents"])
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 0.5 * len(agents) + 2.5))
-    for i, agent in enumerate(agents):
-        a = result["agents"][agent]
-        y = len(agents) - 1 - i
-        left.errorbar(a["mean"][0], y, xerr=[[a["mean"][0] - a["mean"][1]], [a["mean"][2] - a["mean"][0]]],
-                      fmt="o", color="black", capsize=4)
-        left.plot(a["replicate_means"], [y] * len(a["replicate_means"]), "|", color="tab:red", ms=12)
-        scores = np.sort(matrices[agent].ravel())
-        right.step(scores, np.arange(1, scores.size + 1) / scores.size, where="post", label=agent)
-    left.set_yticks(range(len(agents)), agents[::-1])
-    left.set_xlabel("mean game score (95% CI; red ticks: replicate means)")
-    left.set_title(f"{result['env_id']}, context {result.get('context', 2)}: {len(result['replicate_seeds'])} bases", fontsize=10)
-    right.set_xlabel("game score")
-    right.set_ylabel("fraction of games <= score")
-    right.set_title("ECDF of all games (replicates pooled)", fontsize=10)
-    right.legend(fontsize=7, loc="lower right")
+    draw_means_and_ecdfs(left, right, [(a, a, result["agents"][a]["mean"], result["agents"][a]["replicate_means"],
+                                        matrices[a].ravel()) for a in agents], "replicate")
+    left.set_title(f"{result['env_id']}, context {result.get('context', 2)}: {len(result['replicate_seeds'])} bases",
+                   fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

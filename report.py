@@ -48,6 +48,7 @@ import numpy as np
 import tyro
 
 import stats
+from whole_games_report import fmt, game_name, plural, read_whole_games, write_whole_games
 
 # Table 4.4's compared agents, in its column order (pnn_normal: a new column on the normal game, issue 20.3)
 AGENTS = ("base_final", "pnn_normal", "memento", "memento_pnn")
@@ -61,21 +62,7 @@ COLOR = {"base": "tab:blue", "base_final": "tab:green", "pnn_normal": "tab:purpl
          "memento_pnn": "tab:red", "fresh_memento": "tab:gray"}
 MANIFEST = "report_manifest.json"
 
-# whole_games.json (written by pipeline.py): the agents, in table order, and what each is (one legend line); each
-# plays its final checkpoint (latest.pt), base_checkpoint the start checkpoint
-WHOLE_GAME_AGENTS = {
-    "base_checkpoint": "the base checkpoint chosen by the selection games, where the others start (1 column)",
-    "base_final": "the base column trained on for the context budget on the normal game",
-    "memento": "the single column trained on for the context budget on the Memento env",
-    "memento_score": "the score selector over the base checkpoint's column and the Memento agent's column",
-    "pnn_normal": "a new PNN column (laterals to the base) trained on the normal game for the same budget",
-    "memento_pnn_score": "Memento-PNN, column k+1 once the game score reaches context k's boundary (score selector)",
-    "memento_pnn_learned": "Memento-PNN, the column picked by the learned probe on the columns' features",
-    "fresh_memento_score": "the score selector over the base checkpoint's column and a fresh network (no laterals) "
-                           "trained on the same Memento env for the same budget: what the laterals buy",
-}
-IMPROVEMENT_PAIRS = (("memento_pnn_score", "base_final"), ("memento_pnn_score", "memento_score"),
-                     ("memento_pnn_score", "pnn_normal"), ("memento_pnn_score", "fresh_memento_score"))
+
 
 
 @dataclass
@@ -524,19 +511,6 @@ def checkpoint_info(g: Group, selection: dict | None = None) -> dict:
             "selection_games": picked}
 
 
-def game_name(env_id: str) -> str:
-    if env_id.startswith("MinAtar/"):
-        return f"{env_id.split('/')[1].rsplit('-', 1)[0]} (MinAtar)"
-    return env_id.replace("NoFrameskip-v4", "")
-
-
-def fmt(x: float | None) -> str:
-    if x is None or math.isnan(x):
-        return "—"
-    digits = 1 if abs(x) >= 10 else 2  # the thesis's one decimal; small (MinAtar) scores need two
-    return f"{x:,.{digits}f}".replace(",", " ")
-
-
 def fmt_steps(step: float | None) -> str:
     if step is None:
         return "?"
@@ -797,179 +771,6 @@ def slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text.replace("NoFrameskip-v4", "")).strip("_")
 
 
-# ----- whole games -----------------------------------------------------------------------------------------------
-def read_whole_games(path: Path) -> dict:
-    """whole_games.json (pipeline.py), checked field by field: one-line errors naming the file and the field."""
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ReportError(f"{path}: not readable JSON ({' '.join(str(e).split())})")
-
-    def bad(where: str, expected: str):
-        raise ReportError(f"{path}: field '{where}' {expected}")
-
-    if not isinstance(data, dict):
-        bad("(top level)", "is not an object, expected {env_id, agents, ...}")
-    if not isinstance(data.get("env_id"), str):
-        bad("env_id", f"is {data.get('env_id')!r}, expected a game id string")
-    agents = data.get("agents")
-    if not isinstance(agents, dict) or not agents:
-        bad("agents", "is missing or empty, expected {agent: {seeds: {seed: [score per game]}}}")
-    for name, agent in agents.items():
-        if name not in WHOLE_GAME_AGENTS:
-            bad(f"agents.{name}", f"is not a known agent, expected one of {', '.join(WHOLE_GAME_AGENTS)}")
-        seeds = agent.get("seeds") if isinstance(agent, dict) else None
-        if not isinstance(seeds, dict) or not seeds:
-            bad(f"agents.{name}.seeds", "is missing or empty, expected {seed: [score per game, ...]}")
-        for seed, scores in seeds.items():
-            if not re.fullmatch(r"-?\d+", str(seed)):
-                bad(f"agents.{name}.seeds.{seed}", "has a key that is not an integer seed")
-            if (not isinstance(scores, list) or not scores
-                    or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-                               for x in scores)):
-                bad(f"agents.{name}.seeds.{seed}", "is not a non-empty list of finite scores")
-        shares = agent.get("column_shares")
-        if shares is not None:
-            if not isinstance(shares, dict) or not all(
-                    isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v) for v in shares.values()):
-                bad(f"agents.{name}.column_shares", "is not {seed: [share of each column, ...]}")
-            if len({len(v) for v in shares.values()}) > 1:
-                bad(f"agents.{name}.column_shares", "lists different numbers of columns for different seeds")
-    return data
-
-
-def whole_game_headline(data: dict, resamples: int, seed: int) -> dict:
-    """Per agent: n seeds and games, mean and IQM of the per-game scores with their 95% stratified bootstrap CIs,
-    std over seed means (ddof 1), column shares; the probabilities of improvement of IMPROVEMENT_PAIRS."""
-    runs = {name: [np.asarray(v, float) for _, v in sorted(a["seeds"].items(), key=lambda kv: int(kv[0]))]
-            for name, a in data["agents"].items()}
-    agents = {}
-    for name in WHOLE_GAME_AGENTS:
-        if name not in data["agents"]:
-            continue
-        a, r = data["agents"][name], runs[name]
-        seed_means = {s: float(np.mean(v)) for s, v in sorted(a["seeds"].items(), key=lambda kv: int(kv[0]))}
-        entry = {"n_seeds": len(r), "n_games": int(sum(x.size for x in r))}
-        for stat_name, statistic in (("mean", stats.mean), ("iqm", stats.iqm)):
-            # every seed played the same games (one whole-game seed, games keyed by index): resampled together
-            e = stats.estimate([r], statistic, resamples, seed, shared_games=len({x.size for x in r}) == 1)
-            entry[stat_name] = {"value": e.value, "ci95": [e.ci_low, e.ci_high]}
-        entry["std_over_seed_means"] = stats.std_ddof1(list(seed_means.values()))
-        entry["seed_means"] = seed_means
-        shares = a.get("column_shares")
-        if shares:
-            matrix = np.array(list(shares.values()), float)
-            entry["column_shares"] = {"mean": matrix.mean(0).tolist(), "n_seeds": len(matrix)}
-        else:
-            entry["column_shares"] = None
-        entry["checkpoints"] = a.get("checkpoints")
-        agents[name] = entry
-    expected = data.get("games_per_seed")
-    notes = [f"agents.{name}.seeds.{s}: {len(v)} games, the file's games_per_seed is {expected}"
-             for name, a in data["agents"].items() for s, v in a["seeds"].items()
-             if isinstance(expected, int) and len(v) != expected]
-    improvements = {}
-    for x, y in IMPROVEMENT_PAIRS:
-        if x in runs and y in runs:
-            shared = len({v.size for v in [*runs[x], *runs[y]]}) == 1  # the same games for both agents
-            e = stats.probability_of_improvement(runs[x], runs[y], resamples, seed, shared_games=shared)
-            improvements[f"{x}_over_{y}"] = {"x": x, "y": y, "value": e.value, "ci95": [e.ci_low, e.ci_high],
-                                             "n_seeds_x": len(runs[x]), "n_games_x": agents[x]["n_games"],
-                                             "n_seeds_y": len(runs[y]), "n_games_y": agents[y]["n_games"]}
-        else:
-            improvements[f"{x}_over_{y}"] = None
-    differences = {}
-    for x, y in IMPROVEMENT_PAIRS:  # game by game, on the seeds both agents have (they play the same games)
-        seeds = sorted(set(data["agents"].get(x, {}).get("seeds", {})) & set(data["agents"].get(y, {}).get("seeds", {})),
-                       key=int)
-        xs = [np.asarray(data["agents"][x]["seeds"][k], float) for k in seeds]
-        ys = [np.asarray(data["agents"][y]["seeds"][k], float) for k in seeds]
-        if not seeds or len({v.size for v in xs + ys}) != 1:
-            differences[f"{x}_minus_{y}"] = None
-            continue
-        d = stats.paired_difference(xs, ys, stats.mean, resamples, seed)
-        differences[f"{x}_minus_{y}"] = {"x": x, "y": y, "value": d.value, "ci95": [d.ci_low, d.ci_high],
-                                         "n_seeds": len(seeds), "n_games": d.n_games}
-    return {key: data.get(key) for key in ("env_id", "eval_seed", "buffer_seeds", "select_seed", "probe_game_seeds",
-                                           "games_per_seed", "base_checkpoint", "commit", "dirty")} | {"agents": agents, "probability_of_improvement": improvements,
-                                                        "paired_differences": differences, "notes": notes}
-
-
-def fmt_ci(entry: dict) -> str:
-    low, high = entry["ci95"]
-    return f"{fmt(entry['value'])} [{fmt(low)}, {fmt(high)}]"
-
-
-def whole_games_md(items: list[tuple[str, Path, dict]], resamples: int, seed: int) -> str:
-    legend = "; ".join(f"**{name}**: {what}" for name, what in WHOLE_GAME_AGENTS.items())
-    md = ["# Whole games from the real start\n", f"Agents: {legend}.\n",
-          f"Per-game scores of every agent and seed; every seed and agent plays the same games (one whole-game "
-          f"seed, game j from the same start and stream), so the 95% CIs resample seeds and game indices together "
-          f"(one set of game indices for all seeds and, in P(X > Y), both agents; percentiles), {resamples:,} "
-          f"resamples, bootstrap seed {seed}. The seeds here are training seeds from one base checkpoint: base "
-          f"training and buffer variance are in none of these CIs (replicates.py reports bases as replicates). "
-          f"IQM = the interquartile (25% trimmed) mean of the games. P(X > Y) = the probability that a random game "
-          f"of X scores more than a random game of Y (ties count 1/2), per game, not rliable's per run.\n"]
-    for label, path, h in items:
-        commit = h.get("commit")
-        state = "" if h.get("dirty") is None else (" (dirty tree)" if h["dirty"] else " (clean tree)")
-        md.append(f"## {label}: {game_name(h['env_id'])}\n")
-        base = f", base checkpoint {h['base_checkpoint']}" if h.get("base_checkpoint") else ""
-        md.append(f"{path}: evaluator seed {h.get('eval_seed')}, {h.get('games_per_seed')} games per agent and seed, "
-                  f"buffer seeds {h.get('buffer_seeds')}{base}, commit {commit[:12] if commit else '?'}{state}.\n")
-        md.append("| agent | seeds (n) | games (n) | mean [95% CI] | IQM [95% CI] | std over seed means (n) | "
-                  "seed means | column shares (mean over seeds, n) |")
-        md.append("|---|---|---|---|---|---|---|---|")
-        for name, a in h["agents"].items():
-            std = a["std_over_seed_means"]
-            shares = a["column_shares"]
-            share_text = ("—" if not shares else ", ".join(f"c{i + 1} {x:.2f}" for i, x in enumerate(shares["mean"]))
-                          + f" (n={shares['n_seeds']})")
-            md.append(f"| {name} | {a['n_seeds']} | {a['n_games']} | {fmt_ci(a['mean'])} | {fmt_ci(a['iqm'])} | "
-                      f"{fmt(std) if std is not None else '—'} (n={a['n_seeds']}) | "
-                      f"{', '.join(fmt(m) for m in a['seed_means'].values())} | {share_text} |")
-        md.append("\n| probability of improvement | P(X > Y) [95% CI] | games (n) X / Y | seeds (n) X / Y |")
-        md.append("|---|---|---|---|")
-        for key, p in h["probability_of_improvement"].items():
-            x, y = key.split("_over_")
-            if p is None:
-                md.append(f"| {x} over {y} | — (not both in the file) | — | — |")
-                continue
-            md.append(f"| {x} over {y} | {p['value']:.3f} [{p['ci95'][0]:.3f}, {p['ci95'][1]:.3f}] | "
-                      f"{p['n_games_x']} / {p['n_games_y']} | {p['n_seeds_x']} / {p['n_seeds_y']} |")
-        md += ["", *(f"- note: {n}" for n in h["notes"])] + ([""] if h["notes"] else [])
-    return "\n".join(md)
-
-
-def plot_whole_games(path: Path, items: list[tuple[str, dict, dict]]) -> None:
-    """Per source one panel: each agent's per-game scores as a box (quartiles, whiskers 1.5 IQR), its IQM as a dot
-    with the 95% CI as a bar."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    height = 1.2 + 0.55 * max(len(h["agents"]) for _, _, h in items)
-    fig, axes = plt.subplots(1, len(items), figsize=(7 * len(items), height), squeeze=False)
-    for ax, (label, data, h) in zip(axes[0], items):
-        names = list(h["agents"])[::-1]  # the table's first agent on top
-        scores = [np.concatenate([np.asarray(v, float) for v in data["agents"][n]["seeds"].values()]) for n in names]
-        ax.boxplot(scores, orientation="horizontal", widths=0.6, showfliers=False,
-                   tick_labels=[f"{n} (n={h['agents'][n]['n_games']} games, "
-                                f"{plural(h['agents'][n]['n_seeds'], 'seed')})" for n in names])
-        for i, n in enumerate(names, start=1):
-            q = h["agents"][n]["iqm"]
-            ax.errorbar([q["value"]], [i], xerr=[[q["value"] - q["ci95"][0]], [q["ci95"][1] - q["value"]]],
-                        fmt="o", color="tab:red", ms=5, capsize=3, label="IQM, 95% CI" if i == 1 else None)
-        ax.set_xlabel("game score of a whole game")
-        ax.set_title(f"{label}: {game_name(h['env_id'])}, whole games\n(box: quartiles and median)", fontsize=10)
-        ax.legend(loc="lower right", fontsize=7)
-        ax.grid(alpha=0.3, axis="x")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 # ----- main ------------------------------------------------------------------------------------------------------
 def write_text(path: Path, text: str) -> None:
     from memento_env import atomic_write
@@ -1064,20 +865,6 @@ def write_curves(out: Path, sourced_chains: list[tuple[Source, list[Chain]]], po
     return written
 
 
-def write_whole_games(out: Path, items: list[tuple[str, Path, dict]], resamples: int, seed: int) -> list[str]:
-    """whole_games.md, headline.json and whole_games.png of the (label, file, data) whole-game inputs."""
-    heads = [(label, path, data, whole_game_headline(data, resamples, seed)) for label, path, data in items]
-    write_text(out / "whole_games.md", whole_games_md([(lb, p, h) for lb, p, _, h in heads], resamples, seed))
-    headline = {"bootstrap": {"resamples": resamples, "seed": seed, "confidence": stats.CONFIDENCE,
-                              "scheme": "percentile bootstrap over seeds and game indices together (every seed "
-                                        "plays the same games: shared_games)"},
-                "legend": WHOLE_GAME_AGENTS,
-                "sources": [{"label": lb, "file": str(p)} | h for lb, p, _, h in heads]}
-    write_text(out / "headline.json", json.dumps(headline, indent=2) + "\n")
-    plot_whole_games(out / "whole_games.png", [(lb, d, h) for lb, _, d, h in heads])
-    return ["whole_games.md", "headline.json", "whole_games.png"]
-
-
 def remove_stale(out: Path, written: list[str]) -> list[str]:
     """Remove what the last report into `out` wrote (its manifest) and this one did not; then the new manifest."""
     removed = []
@@ -1120,10 +907,6 @@ def report(args: Args) -> dict:
     return {"out": out, "written": written, "removed": removed, "missing": missing,
             "runs": sum(len(s.runs) for s in sources), "groups": sum(len(g) for _, g in groups),
             "sources": len(sources), "whole_games": len(whole_games)}
-
-
-def plural(n: int, word: str, plural_word: str | None = None) -> str:
-    return f"{n} {word if n == 1 else plural_word or word + 's'}"
 
 
 def main(argv: list[str] | None = None) -> int:

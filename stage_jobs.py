@@ -44,13 +44,13 @@ class Resources:
     account: str | None = None
     """SLURM account (sbatch --account; None: the user's default)"""
     time_min: int = 1440
-    """wall-clock limit of each job in minutes (sbatch --time); a training run stopped by it is resubmitted and
-    resumes from its latest.pt"""
+    """wall-clock limit of each job in minutes (sbatch --time); a training job stopped by it is resubmitted and
+    resumes from its latest.pt, any other job starts again"""
     cpus: int = 16
     """CPUs of each job (sbatch --cpus-per-task): the emulators run on them"""
     gpus: int = 1
-    """GPUs of each job (sbatch --gpus-per-node); a training job with more than 1 runs the trainer under torchrun,
-    one rank per GPU (--num-envs must divide by it)"""
+    """GPUs of each job (sbatch --gpus-per-node): for training, more than 1 runs the trainer under torchrun, one rank
+    per GPU (--num-envs must divide by it); the other stages use at most 1"""
     mem: str | None = "64G"
     """memory of each job (sbatch --mem, SLURM's syntax: 64G, 500M; None: the partition's default)"""
 

@@ -25,7 +25,7 @@ import threading
 import time
 from pathlib import Path
 
-import pipeline
+import pipeline_plan as plan
 
 FORMAT_VERSION = 1
 SWEEP_ONLY = ("env_ids", "games_at_once", "out", "env_id", "replicates")  # set per game, never passed through
@@ -56,70 +56,70 @@ def cli_flags(args, defaults, prefix: str = "--") -> list[str]:
     return flags
 
 
-def game_argv(args: pipeline.Args, env_id: str, out: Path) -> list[str]:
+def game_argv(args: plan.Args, env_id: str, out: Path) -> list[str]:
     """pipeline.py's command line of one game of the sweep."""
-    game = dataclasses.replace(args, **{k: getattr(pipeline.Args(), k) for k in SWEEP_ONLY})
-    return [sys.executable, str(pipeline.ROOT / "pipeline.py"), "--env-id", env_id, "--out", str(out),
-            *cli_flags(game, pipeline.Args())]
+    game = dataclasses.replace(args, **{k: getattr(plan.Args(), k) for k in SWEEP_ONLY})
+    return [sys.executable, str(plan.ROOT / "pipeline.py"), "--env-id", env_id, "--out", str(out),
+            *cli_flags(game, plan.Args())]
 
 
 def replicate_folder(seed: int) -> str:
     return f"base_s{seed}"
 
 
-def replicate_argv(args: pipeline.Args, seed: int, out: Path) -> list[str]:
+def replicate_argv(args: plan.Args, seed: int, out: Path) -> list[str]:
     """pipeline.py's command line of one replicate: one base seed, its compared agents trained once with its seed,
     the plateau premise required."""
-    one = dataclasses.replace(args, **{k: getattr(pipeline.Args(), k) for k in SWEEP_ONLY}, base_seeds=(seed,),
+    one = dataclasses.replace(args, **{k: getattr(plan.Args(), k) for k in SWEEP_ONLY}, base_seeds=(seed,),
                               seeds=(seed,), require_plateau=True)
-    return [sys.executable, str(pipeline.ROOT / "pipeline.py"), "--env-id", args.env_id, "--out", str(out),
-            *cli_flags(one, pipeline.Args())]
+    return [sys.executable, str(plan.ROOT / "pipeline.py"), "--env-id", args.env_id, "--out", str(out),
+            *cli_flags(one, plan.Args())]
 
 
 def read_sweep(path: Path) -> dict:
     if not path.is_file():
-        return {"format_version": FORMAT_VERSION, "created_at": pipeline.now(), "games": {}}
+        return {"format_version": FORMAT_VERSION, "created_at": plan.now(), "games": {}}
     try:
         record = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise pipeline.PipelineError(f"{path}: not readable JSON ({e})")
+        raise plan.PipelineError(f"{path}: not readable JSON ({e})")
     if record.get("format_version") != FORMAT_VERSION:
-        raise pipeline.PipelineError(f"{path}: field 'format_version' is {record.get('format_version')}, expected "
+        raise plan.PipelineError(f"{path}: field 'format_version' is {record.get('format_version')}, expected "
                                      f"{FORMAT_VERSION}")
     return record
 
 
-def run_sweep(args: pipeline.Args) -> int:
+def run_sweep(args: plan.Args) -> int:
     """One pipeline per game of --env-ids."""
     out = Path(args.out or f"runs/sweep__{int(time.time())}")
     if out.exists() and not out.is_dir():
-        raise pipeline.PipelineError(f"--out {out}: is a file, expected a folder")
+        raise plan.PipelineError(f"--out {out}: is a file, expected a folder")
     folders = {g: out / game_folder(g) for g in args.env_ids}
     if len(set(folders.values())) < len(folders):
-        raise pipeline.PipelineError(f"--env-ids {' '.join(args.env_ids)}: two games share a folder name")
+        raise plan.PipelineError(f"--env-ids {' '.join(args.env_ids)}: two games share a folder name")
     for g, folder in folders.items():  # every game's flags and folder, before anything starts
         game = dataclasses.replace(args, env_id=g, env_ids=(), out=str(folder))
-        pipeline.check_args(game)
-        pipeline.check_stage_flags(game)
-        pipeline.load_record(folder, g)
+        plan.check_args(game)
+        plan.check_stage_flags(game)
+        plan.load_record(folder, g)
     commands = {g: game_argv(args, g, folder) for g, folder in folders.items()}
-    return run_pipelines(args, out, folders, commands, "sweep.json", pipeline.REPORT)
+    return run_pipelines(args, out, folders, commands, "sweep.json", plan.REPORT)
 
 
-def run_replicates(args: pipeline.Args) -> int:
+def run_replicates(args: plan.Args) -> int:
     """One pipeline per base seed of --base-seeds (--replicates): bases as replicates."""
     out = Path(args.out or f"runs/{args.env_id.replace('/', '_')}__replicates__{int(time.time())}")
     if out.exists() and not out.is_dir():
-        raise pipeline.PipelineError(f"--out {out}: is a file, expected a folder")
+        raise plan.PipelineError(f"--out {out}: is a file, expected a folder")
     folders = {str(b): out / replicate_folder(b) for b in args.base_seeds}
-    pipeline.check_stage_flags(args)
+    plan.check_stage_flags(args)
     for folder in folders.values():
-        pipeline.load_record(folder, args.env_id)
+        plan.load_record(folder, args.env_id)
     commands = {str(b): replicate_argv(args, b, folders[str(b)]) for b in args.base_seeds}
-    return run_pipelines(args, out, folders, commands, "replicates_sweep.json", pipeline.ROOT / "replicates.py")
+    return run_pipelines(args, out, folders, commands, "replicates_sweep.json", plan.ROOT / "replicates.py")
 
 
-def run_pipelines(args: pipeline.Args, out: Path, folders: dict[str, Path], commands: dict[str, list[str]],
+def run_pipelines(args: plan.Args, out: Path, folders: dict[str, Path], commands: dict[str, list[str]],
                   record_name: str, report_script: Path) -> int:
     """Run the pipelines side by side (--games-at-once), record each in <out>/<record_name>, then the report."""
     if args.dry_run:
@@ -130,7 +130,7 @@ def run_pipelines(args: pipeline.Args, out: Path, folders: dict[str, Path], comm
     record = read_sweep(path)
     for g, folder in folders.items():
         record["games"].setdefault(g, {}).update({"out": folder.name, "argv": commands[g], "status": "pending"})
-    save = lambda: pipeline.write_json_atomic(path, record | {"updated_at": pipeline.now()})  # noqa: E731
+    save = lambda: plan.write_json_atomic(path, record | {"updated_at": plan.now()})  # noqa: E731
     save()
     at_once = args.games_at_once or (1 if args.launcher == "local" else len(folders))
     what = "games" if record_name == "sweep.json" else "replicates (base seeds)"
@@ -157,7 +157,7 @@ def run_pipelines(args: pipeline.Args, out: Path, folders: dict[str, Path], comm
 
         reader = threading.Thread(target=copy_output, daemon=True)
         reader.start()
-        record["games"][g].update({"status": "running", "started_at": pipeline.now()})
+        record["games"][g].update({"status": "running", "started_at": plan.now()})
         save()
         return proc, reader
 
@@ -175,7 +175,7 @@ def run_pipelines(args: pipeline.Args, out: Path, folders: dict[str, Path], comm
                 rc = proc.returncode
                 status = ("done" if rc == 0 else "interrupted" if rc == 130 else "left_out" if rc == LEFT_OUT
                           else "failed")
-                record["games"][g].update({"status": status, "returncode": rc, "finished_at": pipeline.now()})
+                record["games"][g].update({"status": status, "returncode": rc, "finished_at": plan.now()})
                 save()
                 print(f"==> [{folders[g].name}] {status} (exit {rc}): {folders[g] / 'pipeline.json'}", flush=True)
             if interrupts and not running:
@@ -210,5 +210,17 @@ def run_pipelines(args: pipeline.Args, out: Path, folders: dict[str, Path], comm
     return 0
 
 
+def main(argv: list[str] | None = None) -> int:
+    """`python sweep.py --env-ids ...` or `--replicates ...`: the same as pipeline.py with those flags."""
+    try:
+        args = plan.parse_args(argv, __doc__.split("\n\n")[0])
+        if not (args.env_ids or args.replicates):
+            raise plan.PipelineError("sweep.py runs several pipelines: expected --env-ids or --replicates (one game: "
+                                     "pipeline.py)")
+        return run_sweep(args) if args.env_ids else run_replicates(args)
+    except (plan.PipelineError, ValueError) as e:
+        raise SystemExit(f"error: {' '.join(str(e).split())}") from None
+
+
 if __name__ == "__main__":
-    sys.exit(pipeline.main())
+    sys.exit(main())

@@ -47,10 +47,14 @@ class Args:
 def env_seconds(env_id: str, num_envs: int, steps: int, memento: bool) -> float:
     import memento_env as me
 
+    try:  # make_vector_env lives in game_backends.py since issue 31; a tree from before has it in memento_env
+        import game_backends as gb
+    except ImportError:
+        gb = me
     kwargs = {"num_workers": 0} if me.is_atari_id(env_id) else {}
     buffer = None
     if memento:  # a buffer of states this env reaches under random play (its building is not timed)
-        env = me.make_vector_env(env_id, num_envs, seed=7, max_episode_frames=2000, **kwargs)
+        env = gb.make_vector_env(env_id, num_envs, seed=7, max_episode_frames=2000, **kwargs)
         env.reset(seed=7)
         rng, states = np.random.default_rng(7), []
         for t in range(60):
@@ -60,7 +64,7 @@ def env_seconds(env_id: str, num_envs: int, steps: int, memento: bool) -> float:
         buffer = me.MementoBuffer.from_states(states, np.zeros(len(states)), env.env_info, {"bench": True})
         env.close()
     # a short frame budget so that resets (Memento resets with a buffer) happen within the measurement
-    env = me.make_vector_env(env_id, num_envs, seed=1, memento_buffer=buffer, max_episode_frames=400, **kwargs)
+    env = gb.make_vector_env(env_id, num_envs, seed=1, memento_buffer=buffer, max_episode_frames=400, **kwargs)
     env.reset(seed=1)
     actions = np.random.default_rng(1).integers(env.single_action_space.n, size=(steps, num_envs))
     start = time.process_time()

@@ -20,6 +20,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import game_backends as gb  # noqa: E402
 import memento_env as me  # noqa: E402
 from atari_env import rom_name  # noqa: E402
 
@@ -39,7 +40,7 @@ class Args:
 
 def make_buffer(env_id: str, num_states: int, seed: int) -> me.MementoBuffer:
     """States cloned mid-game from a few random-play games."""
-    envs = me.make_vector_env(env_id, 8, seed, clip_rewards=False, num_workers=0)
+    envs = gb.make_vector_env(env_id, 8, seed, clip_rewards=False, num_workers=0)
     envs.reset()
     rng = np.random.default_rng(seed)
     states = []
@@ -97,9 +98,9 @@ def main(args: Args) -> None:
     print(f"{args.env_id}, {n} envs, {args.steps} steps x {args.rounds} rounds, {os.cpu_count()} CPUs")
     buf = make_buffer(args.env_id, args.buffer_states, args.seed)
     builders = {
-        "(a) memento_env, no buffer": lambda: me.make_vector_env(args.env_id, n, args.seed,
+        "(a) memento_env, no buffer": lambda: gb.make_vector_env(args.env_id, n, args.seed,
                                                                  num_workers=args.num_workers),
-        "(b) memento_env, Memento buffer": lambda: me.make_vector_env(args.env_id, n, args.seed, memento_buffer=buf,
+        "(b) memento_env, Memento buffer": lambda: gb.make_vector_env(args.env_id, n, args.seed, memento_buffer=buf,
                                                                       num_workers=args.num_workers),
         "(c) ale_py AtariVectorEnv (C++)": lambda: make_ale_vector(args.env_id, n, args.seed),
     }

@@ -14,7 +14,9 @@ import torch
 
 import analyze
 import evaluate_memento_buffer as ev
+import game_backends as gb
 import memento_env as me
+import transfer_analysis
 from pnn import PNN
 from ppo_pnn_memento import Args as TrainArgs, train
 
@@ -93,11 +95,11 @@ def test_command_writes_every_file_of_both_analyses(tiny_pipeline, tmp_path, mon
     assert sel["score_selector"]["score"]["n"] == 4 and sel["learned_selector"]["score"]["n"] == 4
     transfer = json.loads((out / "transfer.json").read_text())
     (res,) = transfer["checkpoints"]
-    assert res["run"] == "c2_memento_pnn_s1" and res["games"] == 4 and res["layers"] == ["conv1", "conv2"]
+    assert res["run"] == "c2_memento_pnn_s1" and res["games"] == 4 and res["layers"] == ["conv1", "fc"]  # MinAtar's fully connected layer
     for layer in res["layers"]:
         shares = [r["afs"] for r in res["rows"] if r["layer"] == layer]
         assert len(shares) == 2 and abs(sum(shares) - 1) < 1e-9
-    assert {a["adapter"] for a in transfer["alphas"]} == {"conv2 <- column 1", "policy head <- column 1",
+    assert {a["adapter"] for a in transfer["alphas"]} == {"fc <- column 1", "policy head <- column 1",
                                                           "value head <- column 1"}
     md = (out / "analysis.md").read_text()
     assert md.startswith("# Observation space and transfer: Breakout (MinAtar)\n\nA tiny test pipeline.")
@@ -108,8 +110,8 @@ def test_afs_of_a_two_column_checkpoint_sums_to_one_per_layer(tiny_pipeline):
     agent = agent_of(tiny_pipeline)
     obs = buffer_states(tiny_pipeline)
     games = np.arange(len(obs)) % 4
-    sums = analyze.fisher_sums(agent.model, obs, games, 4, batch=5)  # batches that cut across games
-    for layer in analyze.afs(sums) + analyze.afs(sums, np.array([0, 0, 3, 1])):  # all games, and a resample
+    sums = transfer_analysis.fisher_sums(agent.model, obs, games, 4, batch=5)  # batches that cut across games
+    for layer in transfer_analysis.afs(sums) + transfer_analysis.afs(sums, np.array([0, 0, 3, 1])):  # all games, and a resample
         assert layer["per_column"].shape == (2,) and abs(layer["per_column"].sum() - 1) < 1e-9
         assert (layer["per_feature"] >= 0).all() and np.allclose(layer["per_feature"].sum(0), 1)
 
@@ -119,7 +121,7 @@ def test_fisher_of_the_last_hidden_layer_matches_its_closed_form(tiny_pipeline):
     d logits_2 / d h_2 = W, so E_a[(d log pi(a) / d h)^2] has a closed form to check the autograd result against."""
     model = agent_of(tiny_pipeline).model
     obs = buffer_states(tiny_pipeline)[:6]
-    terms = analyze.fisher_terms(model, obs)
+    terms = transfer_analysis.fisher_terms(model, obs)
     with torch.no_grad():
         logits, _, _ = model.forward_all_columns(torch.from_numpy(obs))
         pi = torch.softmax(logits[-1].double(), 1)  # (B, A)
@@ -137,14 +139,14 @@ def test_switched_off_adapters_leave_the_earlier_column_no_fisher_information(ti
     obs = buffer_states(tiny_pipeline)
     games = np.zeros(len(obs), np.int64)
     # every adapter of column 2 off: column 1 cannot reach column 2's policy, AFS = (0, 1) in every layer
-    off = analyze.afs(analyze.fisher_sums(agent_of(tiny_pipeline, ("conv2", "policy_head", "value_head")).model,
+    off = transfer_analysis.afs(transfer_analysis.fisher_sums(agent_of(tiny_pipeline, ("conv2", "policy_head", "value_head")).model,
                                           obs, games, 1))
     for layer in off:
         assert layer["per_column"].tolist() == [0.0, 1.0]
     # only conv2's adapter off: column 1's conv1 still reaches the policy through column 1's own conv2 and the head
     # adapter (the gradient flows through both columns, not only along the direct adapter)
-    partly = analyze.fisher_sums(agent_of(tiny_pipeline, ("conv2",)).model, obs, games, 1)
-    assert partly.g2[0][0, 0].sum() > 0 and analyze.afs(partly)[0]["per_column"][0] > 0
+    partly = transfer_analysis.fisher_sums(agent_of(tiny_pipeline, ("conv2",)).model, obs, games, 1)
+    assert partly.g2[0][0, 0].sum() > 0 and transfer_analysis.afs(partly)[0]["per_column"][0] > 0
 
 
 def test_aps_is_zero_with_zero_noise_and_for_a_layer_the_policy_does_not_read(tiny_pipeline):
@@ -170,7 +172,7 @@ def test_aps_is_zero_with_zero_noise_and_for_a_layer_the_policy_does_not_read(ti
 def test_the_shuffled_label_control_is_near_chance_where_the_labels_are_clear():
     """Real Breakout observations of random play in 20 games, labelled by a linear fact of the grid: the paddle
     in the left or the right half. The real labels are learned; the shuffled ones must stay near chance."""
-    envs = me.make_vector_env(GAME, 20, seed=3)
+    envs = gb.make_vector_env(GAME, 20, seed=3)
     obs, _ = envs.reset()
     rng = np.random.default_rng(0)
     x, groups = [], []
@@ -188,7 +190,7 @@ def test_the_shuffled_label_control_is_near_chance_where_the_labels_are_clear():
 
 
 def test_atari_frames_are_played_embedded_and_drawn_as_grey_images(tmp_path):
-    info, backend = me.env_info_for("BreakoutNoFrameskip-v4")
+    info, backend = gb.env_info_for("BreakoutNoFrameskip-v4")
     model = PNN((4, 84, 84), info["num_actions"], 2, seed=0).eval()
     agent = analyze.Agent(run="atari", run_dir=tmp_path, checkpoint=tmp_path / "none.pt", sha256="", mode="memento_pnn",
                           model=model, env_id="BreakoutNoFrameskip-v4", start_buffer=None, context_buffers=[],
@@ -199,8 +201,8 @@ def test_atari_frames_are_played_embedded_and_drawn_as_grey_images(tmp_path):
     sample = analyze.play_sample(agent, 0, None, "base agent", args, 1)
     assert sample.obs.shape == (20, 4, 84, 84) and sample.obs.dtype == np.uint8 and sample.pool_games == 2
     assert sample.obs.max() > 1  # frames, not a grid
-    sums = analyze.fisher_sums(model, sample.obs, sample.groups, 2)
-    assert [len(layer["per_column"]) for layer in analyze.afs(sums)] == [2, 2, 2]  # conv1..conv3
+    sums = transfer_analysis.fisher_sums(model, sample.obs, sample.groups, 2)
+    assert [len(layer["per_column"]) for layer in transfer_analysis.afs(sums)] == [2, 2, 2]  # conv1..conv3
     other = analyze.Sample("Memento-PNN agent", sample.obs[::-1].copy(), sample.groups, sample.scores, 60, 2)
     y, _ = analyze.embed(analyze.flat(np.concatenate([sample.obs, other.obs])), "tsne", args)
     analyze.plot_samples(tmp_path / "samples.png", y, [sample, other], 0, 1, args, "Atari")

@@ -4,13 +4,14 @@ episodes through the one memento_reset, drawing the buffer row from the env's ow
 import numpy as np
 import pytest
 
+import game_backends as gb
 import memento_env as me
 
 GAMES = {"atari": ("BreakoutNoFrameskip-v4", 3), "minatar": ("MinAtar/Breakout-v1", 2)}  # id, streams per env
 
 
 def _buffer(env_id):
-    envs = me.make_vector_env(env_id, 2, 0, num_workers=0)
+    envs = gb.make_vector_env(env_id, 2, 0, num_workers=0)
     envs.reset(seed=0)
     rng, states = np.random.default_rng(0), []
     for t in range(30):
@@ -43,21 +44,21 @@ def test_memento_reset_draws_once_restores_then_gives_a_fresh_future_and_sets_th
 
 def test_both_backends_satisfy_the_contract_and_the_vector_obs_env_does_not(backend):
     env_id, _, buf = backend
-    envs = me.make_vector_env(env_id, 1, 0, memento_buffer=buf, num_workers=0)
+    envs = gb.make_vector_env(env_id, 1, 0, memento_buffer=buf, num_workers=0)
     try:
         assert isinstance(envs, me.ClonableVectorEnv)
         assert envs.memento_buffer is buf and envs.env_info["frame_cap_counts"] == me.FRAME_CAP_COUNTS
-        assert tuple(envs.single_observation_space.shape) == me.observation_shape(env_id)
+        assert tuple(envs.single_observation_space.shape) == gb.observation_shape(env_id)
     finally:
         envs.close()
-    cartpole = me.make_vector_env("CartPole-v1", 1, 0)
+    cartpole = gb.make_vector_env("CartPole-v1", 1, 0)
     assert not isinstance(cartpole, me.ClonableVectorEnv)  # no clone/restore, so no Memento buffer
     cartpole.close()
 
 
 def test_a_memento_reset_starts_at_the_row_the_envs_own_stream_draws(backend):
     env_id, streams, buf = backend
-    envs = me.make_vector_env(env_id, 1, 0, memento_buffer=buf, num_workers=0)
+    envs = gb.make_vector_env(env_id, 1, 0, memento_buffer=buf, num_workers=0)
     try:
         for seed in (3, 4, 5):
             envs.reset(seed=seed)

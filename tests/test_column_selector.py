@@ -9,6 +9,7 @@ import torch
 
 import column_selector as cs
 import evaluate_memento_buffer as ev
+import game_backends as gb
 import memento_env as me
 from pnn import PNN, save_checkpoint
 
@@ -17,7 +18,7 @@ BREAKOUT, FREEWAY = "MinAtar/Breakout-v1", "MinAtar/Freeway-v1"
 
 def buffer_of_states(path: Path, env_id: str, actions, num_envs: int = 4, seed: int = 0, game_score=None) -> Path:
     """States reached by playing `actions` (one per step, all envs); `game_score` overrides their scores."""
-    envs = me.make_vector_env(env_id, num_envs, seed, clip_rewards=False)
+    envs = gb.make_vector_env(env_id, num_envs, seed, clip_rewards=False)
     envs.reset(seed=seed)
     for a in actions:
         envs.step(np.full(num_envs, a))
@@ -30,7 +31,7 @@ def buffer_of_states(path: Path, env_id: str, actions, num_envs: int = 4, seed: 
 
 
 def two_column_checkpoint(path: Path, env_id: str, buffer1: Path, seed: int = 0) -> Path:
-    envs = me.make_vector_env(env_id, 1, 0)
+    envs = gb.make_vector_env(env_id, 1, 0)
     info = envs.env_info
     model = PNN(envs.single_observation_space.shape, envs.single_action_space.n, 2, seed=seed)
     envs.close()

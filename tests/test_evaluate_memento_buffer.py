@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 import torch
 
+import buffer_summary
 import evaluate_memento_buffer as ev
-from memento_env import MementoBuffer, make_vector_env
+from game_backends import make_vector_env
+from memento_env import MementoBuffer
 from pnn import PNN, save_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -338,7 +340,7 @@ def test_ctrl_c_writes_finished_episodes_as_partial_and_leaves_output_untouched(
 
 def test_every_summary_key_is_documented_and_paths_are_absolute(random_run):
     _, (path, summary) = random_run
-    documented = {k.strip() for keys in ev.SUMMARY_KEYS for k in keys.split(",")}
+    documented = {k.strip() for keys in buffer_summary.SUMMARY_KEYS for k in keys.split(",")}
     assert set(summary) <= documented, set(summary) - documented
     assert Path(summary["buffer"]).is_absolute() and Path(summary["checkpoint"]).is_absolute()
     assert Path(summary["buffer"]) == Path(path).resolve()

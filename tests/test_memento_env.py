@@ -12,6 +12,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import atari_env  # noqa: E402
+import game_backends as gb  # noqa: E402
 import memento_env as me  # noqa: E402
 
 BREAKOUT = "BreakoutNoFrameskip-v4"
@@ -21,7 +22,7 @@ ASTERIX = "AsterixNoFrameskip-v4"
 
 def _play_and_clone(env_id, num_steps, clone_every, seed=0, episodic_life=False):
     """Play one env with random actions; clone its state every `clone_every` steps (until the game ends)."""
-    envs = me.make_vector_env(env_id, 1, seed, episodic_life=episodic_life, clip_rewards=False, num_workers=0)
+    envs = gb.make_vector_env(env_id, 1, seed, episodic_life=episodic_life, clip_rewards=False, num_workers=0)
     envs.reset()
     rng = np.random.default_rng(seed)
     states = []
@@ -52,7 +53,7 @@ def breakout_buffer(tmp_path_factory):
 
 
 def test_spaces_env_info_and_unknown_ids():
-    envs = me.make_vector_env(BREAKOUT, 3, seed=0, num_workers=2)
+    envs = gb.make_vector_env(BREAKOUT, 3, seed=0, num_workers=2)
     try:
         obs, infos = envs.reset()
         assert obs.shape == (3, 4, 84, 84) and obs.dtype == np.uint8 and infos == {}
@@ -75,12 +76,12 @@ def test_spaces_env_info_and_unknown_ids():
     envs.close()  # idempotent
     for bad in ("NoSuchGameNoFrameskip-v4", "NoSuchEnv-v0"):
         with pytest.raises(me.EnvError) as e:
-            me.make_vector_env(bad, 2, seed=0)
+            gb.make_vector_env(bad, 2, seed=0)
         assert bad in str(e.value) and "\n" not in str(e.value)
 
 
 def test_cartpole_same_info_contract():
-    envs = me.make_vector_env("CartPole-v1", 4, seed=0)
+    envs = gb.make_vector_env("CartPole-v1", 4, seed=0)
     obs, _ = envs.reset()
     assert obs.shape == (4, 4) and obs.dtype == np.float32
     assert envs.env_info["preprocessing"] == {} and envs.env_info["rom"] is None
@@ -101,8 +102,8 @@ def test_cartpole_same_info_contract():
 @pytest.mark.parametrize("env_id", [BREAKOUT, PHOENIX])
 def test_replay_is_exact_in_a_fresh_vector_env(env_id):
     n_act = 4 if env_id == BREAKOUT else 8
-    a = me.make_vector_env(env_id, 2, seed=3, clip_rewards=False)
-    b = me.make_vector_env(env_id, 2, seed=99, clip_rewards=False)
+    a = gb.make_vector_env(env_id, 2, seed=3, clip_rewards=False)
+    b = gb.make_vector_env(env_id, 2, seed=99, clip_rewards=False)
     try:
         rng = np.random.default_rng(0)
         a.reset()
@@ -134,7 +135,7 @@ def test_replay_is_exact_in_a_fresh_vector_env(env_id):
 
 def test_episodic_life_continues_the_game_and_memento_reset_after_game_over(breakout_buffer):
     buf = me.MementoBuffer.load(breakout_buffer)
-    envs = me.make_vector_env(BREAKOUT, 1, seed=5, memento_buffer=breakout_buffer, clip_rewards=False,
+    envs = gb.make_vector_env(BREAKOUT, 1, seed=5, memento_buffer=breakout_buffer, clip_rewards=False,
                               num_workers=0)
     obs, _ = envs.reset()
     rng = np.random.default_rng(1)
@@ -173,11 +174,11 @@ def test_episodic_life_continues_the_game_and_memento_reset_after_game_over(brea
 
 def test_memento_first_obs_is_the_stored_stack(breakout_buffer):
     buf = me.MementoBuffer.load(breakout_buffer)
-    plain = me.make_vector_env(BREAKOUT, 1, seed=0, num_workers=0)
+    plain = gb.make_vector_env(BREAKOUT, 1, seed=0, num_workers=0)
     start_obs, _ = plain.reset()
     plain.close()
-    envs = me.make_vector_env(BREAKOUT, 6, seed=11, memento_buffer=breakout_buffer)
-    again = me.make_vector_env(BREAKOUT, 6, seed=11, memento_buffer=breakout_buffer, num_workers=0)
+    envs = gb.make_vector_env(BREAKOUT, 6, seed=11, memento_buffer=breakout_buffer)
+    again = gb.make_vector_env(BREAKOUT, 6, seed=11, memento_buffer=breakout_buffer, num_workers=0)
     try:
         obs, _ = envs.reset()
         assert np.array_equal(obs, again.reset()[0])  # sampling seeded from (seed, env index), not workers
@@ -204,7 +205,7 @@ def test_memento_first_obs_is_the_stored_stack(breakout_buffer):
 def test_reward_clipping_is_for_training_only():
     runs = {}
     for clip in (True, False):
-        envs = me.make_vector_env(ASTERIX, 1, seed=2, clip_rewards=clip, max_episode_frames=1200, num_workers=0)
+        envs = gb.make_vector_env(ASTERIX, 1, seed=2, clip_rewards=clip, max_episode_frames=1200, num_workers=0)
         envs.reset()
         rng = np.random.default_rng(0)
         rewards, stats = [], None
@@ -226,7 +227,7 @@ def test_reward_clipping_is_for_training_only():
 
 
 def test_frame_cap_truncates():
-    envs = me.make_vector_env(ASTERIX, 1, seed=4, max_episode_frames=400, num_workers=0)
+    envs = gb.make_vector_env(ASTERIX, 1, seed=4, max_episode_frames=400, num_workers=0)
     envs.reset()
     for t in range(1, 200):
         _, _, te, tr, info = envs.step(np.zeros(1, np.int64))
@@ -241,7 +242,7 @@ def test_frame_cap_truncates():
 
 
 def test_worker_errors_are_one_line_and_do_not_hang():
-    envs = me.make_vector_env(BREAKOUT, 2, seed=0)
+    envs = gb.make_vector_env(BREAKOUT, 2, seed=0)
     envs.reset()
     good = envs.clone_states([1])[0]
     bad = dict(good, ale_state=b"not an ALE state")
@@ -263,7 +264,7 @@ def test_worker_errors_are_one_line_and_do_not_hang():
 
 
 def test_buffer_round_trip(breakout_buffer, tmp_path):
-    buf = me.MementoBuffer.load(breakout_buffer, expect_env_info=me.make_vector_env(BREAKOUT, 1, 0,
+    buf = me.MementoBuffer.load(breakout_buffer, expect_env_info=gb.make_vector_env(BREAKOUT, 1, 0,
                                                                                    num_workers=0).env_info)
     assert len(buf) >= 4 and buf.metadata["format_version"] == me.FORMAT_VERSION
     assert buf.metadata["provenance"]["column"] == 1 and buf.metadata["rom"] == "breakout"
@@ -341,7 +342,7 @@ def test_missing_truncated_corrupt_and_other_game(breakout_buffer, tmp_path):
         assert isinstance(e.value, me.IncompatibleError)
         assert "\n" not in str(e.value) and str(breakout_buffer) in str(e.value) and field in str(e.value)
     with pytest.raises(me.BufferError) as e:  # a Memento env refuses another game's buffer
-        me.make_vector_env(ASTERIX, 1, 0, memento_buffer=breakout_buffer, num_workers=0)
+        gb.make_vector_env(ASTERIX, 1, 0, memento_buffer=breakout_buffer, num_workers=0)
     assert "env_id" in str(e.value)
     with pytest.raises(me.IncompatibleError) as e:
         me.check_same_game(good, asterix, "ckpt.pt")
@@ -354,10 +355,10 @@ def test_missing_truncated_corrupt_and_other_game(breakout_buffer, tmp_path):
 
 def test_restore_fidelity_check(breakout_buffer):
     buf = me.MementoBuffer.load(breakout_buffer)
-    me.check_restore_fidelity(BREAKOUT, [buf.state(i) for i in range(len(buf))])  # Breakout round-trips: no error
+    gb.check_restore_fidelity(BREAKOUT, [buf.state(i) for i in range(len(buf))])  # Breakout round-trips: no error
     states, _ = _play_and_clone("QbertNoFrameskip-v4", 60, 30)  # Q*bert does not round-trip in ale-py 0.12
     with pytest.raises(me.RestoreFidelityError) as e:
-        me.check_restore_fidelity("QbertNoFrameskip-v4", states)
+        gb.check_restore_fidelity("QbertNoFrameskip-v4", states)
     assert "qbert" in str(e.value).lower() and "\n" not in str(e.value)
 
 
@@ -369,7 +370,7 @@ def test_memento_episodes_get_the_full_frame_budget_from_their_start_state(tmp_p
     assert len(late) == 2 and all(s["frame"] > 200 for s in late)
     path = tmp_path / "late.npz"
     me.MementoBuffer.from_states(late, [0.0] * len(late), env_info, {"source": "test"}).save(path)
-    envs = me.make_vector_env(pong, 2, seed=0, memento_buffer=path, max_episode_frames=200, num_workers=0)
+    envs = gb.make_vector_env(pong, 2, seed=0, memento_buffer=path, max_episode_frames=200, num_workers=0)
     try:
         assert envs.env_info["max_episode_frames"] == 200
         assert envs.env_info["frame_cap_counts"] == me.FRAME_CAP_COUNTS

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import evaluate_memento_buffer as ev
+import game_backends as gb
 import memento_env as me
 from pnn import PNN, count_parameters, load_checkpoint
 from ppo_pnn_memento import Args, train
@@ -18,7 +19,7 @@ CHANNELS = {"Asterix": 4, "Breakout": 4, "Freeway": 7, "Seaquest": 10, "SpaceInv
 
 
 def random_states(env_id, steps=60, num_envs=4, seed=0, max_episode_frames=108_000):
-    envs = me.make_vector_env(env_id, num_envs, seed, clip_rewards=False, max_episode_frames=max_episode_frames)
+    envs = gb.make_vector_env(env_id, num_envs, seed, clip_rewards=False, max_episode_frames=max_episode_frames)
     envs.reset(seed=seed)
     rng = np.random.default_rng(seed)
     for _ in range(steps):
@@ -38,7 +39,7 @@ def test_spaces_actions_and_scores_match_minatar(game):
         minatar.gym.register_envs()
 
     reference = gym.make(f"MinAtar/{game}-v1")  # the testbed's own gymnasium env: its minimal action set
-    envs = me.make_vector_env(f"MinAtar/{game}-v1", 3, seed=0, clip_rewards=False)
+    envs = gb.make_vector_env(f"MinAtar/{game}-v1", 3, seed=0, clip_rewards=False)
     try:
         obs, _ = envs.reset()
         assert obs.shape == (3, CHANNELS[game], 10, 10) and obs.dtype == np.uint8 and set(np.unique(obs)) <= {0, 1}
@@ -54,7 +55,7 @@ def test_spaces_actions_and_scores_match_minatar(game):
                 returns[i] = 0
         for score, summed, length in finished:  # the game score is the sum of raw rewards
             assert score == summed and length >= 1
-        assert me.make_vector_env(f"MinAtar/{game}-v0", 1, 0).single_action_space.n == 6
+        assert gb.make_vector_env(f"MinAtar/{game}-v0", 1, 0).single_action_space.n == 6
     finally:
         envs.close()
         reference.close()
@@ -64,11 +65,11 @@ def test_spaces_actions_and_scores_match_minatar(game):
 def test_restored_states_replay_exactly_and_are_stored_without_pickle(game, tmp_path):
     env_id = f"MinAtar/{game}-v1"
     states, info = random_states(env_id, steps=80)
-    me.check_restore_fidelity(env_id, states, num_steps=300, max_states=4)
+    gb.check_restore_fidelity(env_id, states, num_steps=300, max_states=4)
     assert all(json.loads(s["ale_state"]) for s in states)  # plain JSON, no pickle
     # a restored state continues as the original does: same observations, rewards, terminals (sticky RNG too)
-    a = me.make_vector_env(env_id, 4, seed=1)
-    b = me.make_vector_env(env_id, 4, seed=2)  # other seed: other RNG streams unless restored
+    a = gb.make_vector_env(env_id, 4, seed=1)
+    b = gb.make_vector_env(env_id, 4, seed=2)  # other seed: other RNG streams unless restored
     a.reset(), b.reset()
     for _ in range(7):
         b.step(np.zeros(4, np.int64))
@@ -83,7 +84,7 @@ def test_restored_states_replay_exactly_and_are_stored_without_pickle(game, tmp_
     with np.load(path, allow_pickle=False) as npz:  # loading never executes code
         assert npz["observations"].shape == (4, CHANNELS[game], 10, 10)
     buf = me.MementoBuffer.load(path, expect_env_info=info)
-    envs = me.make_vector_env(env_id, 3, seed=0, memento_buffer=path)
+    envs = gb.make_vector_env(env_id, 3, seed=0, memento_buffer=path)
     obs, _ = envs.reset()
     for i in range(3):  # the first observation of a Memento episode is a stored state's
         assert any(np.array_equal(obs[i], o) for o in buf.observations)
@@ -96,12 +97,12 @@ def test_corrupt_state_and_bad_buffers_give_one_line_errors(tmp_path):
     me.MementoBuffer.from_states(states, [0.0, 0.0], info, {"source": "test"}).save(path)
     for env_id in ("MinAtar/Asterix-v1", "BreakoutNoFrameskip-v4"):  # another MinAtar game; an Atari run
         with pytest.raises(me.BufferError) as e:
-            me.make_vector_env(env_id, 1, 0, memento_buffer=path)
+            gb.make_vector_env(env_id, 1, 0, memento_buffer=path)
         assert "field 'env_id'" in str(e.value) and "\n" not in str(e.value)
     with pytest.raises(me.EnvError) as e:
-        me.make_vector_env("MinAtar/Pacman-v1", 1, 0)
+        gb.make_vector_env("MinAtar/Pacman-v1", 1, 0)
     assert "MinAtar/<Game>-v1" in str(e.value)
-    envs = me.make_vector_env("MinAtar/Asterix-v1", 1, 0)
+    envs = gb.make_vector_env("MinAtar/Asterix-v1", 1, 0)
     with pytest.raises(me.EnvError) as e:  # a Breakout state restored into Asterix
         envs.restore_states([0], [{**states[0], "observation": np.zeros((4, 10, 10), np.uint8)}])
     assert "does not belong to game" in str(e.value)
@@ -110,7 +111,7 @@ def test_corrupt_state_and_bad_buffers_give_one_line_errors(tmp_path):
 def test_frame_cap_counts_from_the_memento_start_state():
     states, info = random_states("MinAtar/Freeway-v1", steps=150, num_envs=2)  # Freeway: no game over for 2500
     buf = me.MementoBuffer.from_states(states, [0.0, 0.0], info, {"source": "test"})
-    envs = me.make_vector_env("MinAtar/Freeway-v1", 2, 0, memento_buffer=buf, max_episode_frames=100)
+    envs = gb.make_vector_env("MinAtar/Freeway-v1", 2, 0, memento_buffer=buf, max_episode_frames=100)
     envs.reset()
     lengths = []
     for _ in range(250):

@@ -299,11 +299,11 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
 
 
 def test_whole_games_json_holds_every_agent_on_disjoint_seeds_with_the_code(interrupted_then_finished):
-    import pipeline
+    import pipeline_plan
 
     out, record = interrupted_then_finished["out"], interrupted_then_finished["after_second"]
     data = json.loads((out / "whole_games.json").read_text())
-    assert list(data["agents"]) == list(pipeline.WHOLE_GAME_AGENTS)
+    assert list(data["agents"]) == list(pipeline_plan.WHOLE_GAME_AGENTS)
     assert data["eval_seed"] == 1000 and 1000 not in data["buffer_seeds"] + data["probe_game_seeds"]
     assert data["eval_seed"] != data["select_seed"]
     for agent, entry in data["agents"].items():
@@ -318,7 +318,7 @@ def test_whole_games_json_holds_every_agent_on_disjoint_seeds_with_the_code(inte
     # context 3: the same games; Memento-PNN and the stacks play 3 columns by the same score switch
     data3 = json.loads((out / "whole_games_c3.json").read_text())
     assert data3["context"] == 3 and data3["eval_seed"] == 1000
-    assert list(data3["agents"]) == [a for a in pipeline.WHOLE_GAME_AGENTS
+    assert list(data3["agents"]) == [a for a in pipeline_plan.WHOLE_GAME_AGENTS
                                      if a not in ("base_checkpoint", "memento_pnn_learned")]
     for agent in ("memento_score", "fresh_memento_score", "memento_pnn_score"):
         stage = record["stages"][f"wg_c3_{agent}_s1"]
@@ -357,10 +357,10 @@ def test_parallel_stages_share_the_cores(tmp_path):
     args = pipeline.Args(env_id=GAME, parallel=2, baselines=True, train_args="--num-envs 4")
     p = pipeline.Pipeline(args, tmp_path / "p", None, dry_run=True)
     threads = str(max(1, (os.cpu_count() or 1) // 2))
-    cmd = p.fresh_command(p.by_name["c1_base_s1"])
+    cmd = p.commands.fresh_command(p.by_name["c1_base_s1"])
     assert cmd[cmd.index("--torch-threads") + 1] == threads
     args = pipeline.Args(env_id=GAME, parallel=2, train_args="--torch-threads 3")
-    cmd = pipeline.Pipeline(args, tmp_path / "q", None, dry_run=True).fresh_command(p.by_name["c1_base_s1"])
+    cmd = pipeline.Pipeline(args, tmp_path / "q", None, dry_run=True).commands.fresh_command(p.by_name["c1_base_s1"])
     assert cmd.count("--torch-threads") == 1 and cmd[cmd.index("--torch-threads") + 1] == "3"
 
 

@@ -6,9 +6,10 @@ import pytest
 import torch
 from scipy import stats
 
-from ppo_pnn_memento import (KL_ADAPTATION, KL_COEFF_FLOOR, Args, adapt_kl_coeff, adapt_kl_coeff_rllib,
-                             budget_line, check_boundaries, compute_gae, parse_args, plateau_check,
-                             plateau_reached, plateau_step, stage_mode, take_rows)
+from plateau import check_boundaries, plateau_check, plateau_reached, plateau_step
+from ppo_pnn_memento import (KL_ADAPTATION, KL_COEFF_FLOOR, Args, adapt_kl_coeff, adapt_kl_coeff_rllib, compute_gae,
+                             parse_args, take_rows)
+from run_bookkeeping import budget_line, stage_mode
 from ranks import rank_seeds
 
 

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 import ppo_pnn_memento
-from memento_env import MementoBuffer, make_vector_env, sha256_file
+from game_backends import make_vector_env
+from memento_env import MementoBuffer, sha256_file
 from pnn import PNN, load_checkpoint
 from ppo_pnn_memento import Args, train
 

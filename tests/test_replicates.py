@@ -110,3 +110,35 @@ def test_a_base_without_a_plateau_is_left_out(tmp_path):
     assert p["selections"]["c1"]["left_out"] == ["c1_base_s1"]
     assert not (out / "runs" / "c2_memento_pnn_s1").exists()
     assert "no base seed plateaued" in run.stdout
+
+
+def test_context_3_pairs_memento_pnn_with_its_one_column_fewer_self_on_the_same_games(sweep, tmp_path):
+    """replicates.py --context 3 reads whole_games_c3.json beside whole_games.json: context 2's Memento-PNN joins
+    as memento_pnn_score_c2 (and C as base_checkpoint), paired game by game; another whole-game seed is refused."""
+    import shutil
+
+    out = tmp_path / "k3"
+    shutil.copytree(sweep[0], out, ignore=shutil.ignore_patterns("runs", "whole_games", "buffers", "logs"))
+    for s in (1, 2):
+        c2 = json.loads((out / f"base_s{s}" / "whole_games.json").read_text())
+        c3 = {**c2, "context": 3, "agents": {a: v for a, v in c2["agents"].items()
+                                             if a not in ("base_checkpoint", "memento_pnn_learned")}}
+        pnn = c3["agents"]["memento_pnn_score"]
+        c3["agents"]["memento_pnn_score"] = {**pnn, "seeds": {k: [x + 1.0 for x in v] for k, v in pnn["seeds"].items()}}
+        (out / f"base_s{s}" / "whole_games_c3.json").write_text(json.dumps(c3))
+    run = subprocess.run([sys.executable, str(ROOT / "replicates.py"), str(out), "--context", "3",
+                          "--bootstrap-resamples", "200"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    result = json.loads((out / "replicates_c3.json").read_text())
+    assert result["context"] == 3 and {"memento_pnn_score_c2", "base_checkpoint"} <= set(result["agents"])
+    pair = result["pairs"]["memento_pnn_score_minus_memento_pnn_score_c2"]
+    assert pair["difference"] == pytest.approx([1.0, 1.0, 1.0]) and pair["verdict"] == "higher"
+    assert result["agents"]["memento_pnn_score_c2"]["replicate_means"] == pytest.approx(
+        json.loads((sweep[0] / "replicates.json").read_text())["agents"]["memento_pnn_score"]["replicate_means"])
+    assert "context 3 (3 PNN columns)" in (out / "replicates_c3.md").read_text()
+    assert (out / "replicates_c3.png").stat().st_size > 10_000
+    c3_path = out / "base_s2" / "whole_games_c3.json"
+    c3_path.write_text(json.dumps({**json.loads(c3_path.read_text()), "eval_seed": 7}))
+    bad = subprocess.run([sys.executable, str(ROOT / "replicates.py"), str(out), "--context", "3"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "field 'eval_seed' is 1000, expected 7" in bad.stderr

@@ -281,7 +281,8 @@ def test_whole_games_headline_table_and_figure(tmp_path):
     pipe = make_pipeline(tmp_path / "pipe")
     seeds = lambda loc, n=3: {str(s): rng.normal(loc, 1.0, 50).round(1).tolist() for s in range(1, n + 1)}
     agents = {"base_checkpoint": {"seeds": seeds(5.0, 1), "checkpoints": {"1": "0" * 64}},
-              "base_final": {"seeds": seeds(5.0)}, "memento_score": {"seeds": seeds(19.5)},
+              "base_final": {"seeds": seeds(5.0)},
+              "memento_score": {"seeds": seeds(19.5), "column_shares": {s: [1.0, 0.0] for s in ("1", "2", "3")}},
               "memento_pnn_score": {"seeds": seeds(20.0),
                                     "column_shares": {"1": [0.7, 0.3], "2": [0.8, 0.2], "3": [0.6, 0.4]}}}
     whole_games(pipe / "whole_games.json", agents)
@@ -313,6 +314,10 @@ def test_whole_games_headline_table_and_figure(tmp_path):
     assert "| memento_pnn_score over base_final | 1.000 [1.000, 1.000] | 150 / 150 | 3 / 3 |" in md
     assert "| memento_pnn_score over pnn_normal | — (not both in the file) |" in md
     assert "c1 0.70, c2 0.30 (n=3)" in md
+    # the table's text follows its n and shares: a selector that never hands over says so, the other does not
+    rows = {line.split(" | ")[0].strip("| "): line for line in md.splitlines() if line.startswith("| ")}
+    assert "never hands over" in rows["memento_score"] and "never hands over" not in rows["memento_pnn_score"]
+    assert "Up to 3 training seeds from one base checkpoint" in md and "One training seed" not in md
     assert (pipe / "whole_games.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the same file given with --whole-games only: the same numbers (same bootstrap seed), written beside it
     other = tmp_path / "elsewhere"

@@ -11,6 +11,7 @@ import torch
 
 import column_selector as cs
 import evaluate_memento_buffer as ev
+import game_backends as gb
 import memento_env as me
 from pnn import PNN, CheckpointError, load_checkpoint, save_checkpoint, stack_checkpoints, stack_columns
 
@@ -19,7 +20,7 @@ SEAQUEST = "MinAtar/Seaquest-v1"  # enemy spawns and sticky actions: its games d
 
 def sharp_checkpoint(path: Path, env_id: str = SEAQUEST, seed: int = 0, lineage: dict | None = None) -> Path:
     """An untrained column whose policy head is scaled up, so that its greedy action follows the observation."""
-    info, _ = me.env_info_for(env_id)
+    info, _ = gb.env_info_for(env_id)
     torch.manual_seed(seed)
     model = PNN(tuple(info["preprocessing"]["obs_shape"]), info["num_actions"], 1, seed=seed)
     with torch.no_grad():
@@ -59,7 +60,7 @@ def test_an_episode_is_the_same_game_whatever_the_slots_and_the_shard(tmp_path):
 
 
 def seaquest_state(steps: int = 30) -> tuple[dict, dict]:
-    envs = me.make_vector_env(SEAQUEST, 1, 3, clip_rewards=False)
+    envs = gb.make_vector_env(SEAQUEST, 1, 3, clip_rewards=False)
     envs.reset(seed=3)
     for t in range(steps):
         envs.step(np.array([t % envs.single_action_space.n]))
@@ -82,14 +83,14 @@ def test_two_memento_resets_into_one_state_have_different_futures_restores_repla
     path = tmp_path / "one_state.npz"
     me.MementoBuffer.from_states([state], [0.0], info, {"source": "test"}).save(path)
     actions = [0] * 120  # NOOP: the sub waits; enemies come from the game's RNG only
-    memento = me.make_vector_env(SEAQUEST, 4, 11, memento_buffer=path, clip_rewards=False)
+    memento = gb.make_vector_env(SEAQUEST, 4, 11, memento_buffer=path, clip_rewards=False)
     memento.reset(seed=11)
     futures = trajectory(memento, actions)
     memento.close()
     distinct = {futures[i].tobytes() for i in range(4)}
     assert len(distinct) >= 3  # the old env: every reset into the state replayed the stored RNG, 1 future
     # restore_states (resume, fidelity check) keeps the stored RNG: one exact future
-    exact = me.make_vector_env(SEAQUEST, 2, 0, clip_rewards=False)
+    exact = gb.make_vector_env(SEAQUEST, 2, 0, clip_rewards=False)
     exact.reset(seed=0)
     exact.restore_states([0, 1], [state, state])
     replay = trajectory(exact, actions[:40])
@@ -98,14 +99,14 @@ def test_two_memento_resets_into_one_state_have_different_futures_restores_repla
 
 
 def test_a_restored_minatar_env_continues_exactly_through_its_next_resets():
-    envs = me.make_vector_env(SEAQUEST, 3, 4, clip_rewards=False)
+    envs = gb.make_vector_env(SEAQUEST, 3, 4, clip_rewards=False)
     envs.reset(seed=4)
     trajectory(envs, [1, 2, 3] * 20)
     saved = envs.clone_states([0, 1, 2])
     actions = [t % 5 for t in range(400)]  # long enough for every game to end and restart
     first = trajectory(envs, actions)
     envs.close()
-    again = me.make_vector_env(SEAQUEST, 3, 99, clip_rewards=False)
+    again = gb.make_vector_env(SEAQUEST, 3, 99, clip_rewards=False)
     again.reset(seed=99)
     again.restore_states([0, 1, 2], saved)
     second = trajectory(again, actions)
@@ -171,7 +172,7 @@ def test_stacked_checkpoint_names_the_memento_buffer_for_the_score_selector(tmp_
 
 
 def test_the_pnn_normal_column_plays_from_game_starts_without_a_buffer(tmp_path):
-    info, _ = me.env_info_for(SEAQUEST)
+    info, _ = gb.env_info_for(SEAQUEST)
     model = PNN(tuple(info["preprocessing"]["obs_shape"]), info["num_actions"], 2, seed=0)
     save_checkpoint(tmp_path / "normal.pt", model, env=info, column=2,
                     lineage={"mode": "pnn_normal", "memento_buffer": None, "parent_lineage": {"mode": "base"}})
@@ -183,7 +184,7 @@ def test_the_pnn_normal_column_plays_from_game_starts_without_a_buffer(tmp_path)
 
 
 def test_a_resume_refuses_a_buffer_or_parent_that_changed_since_the_run_started(tmp_path):
-    from ppo_pnn_memento import check_resume_inputs
+    from run_bookkeeping import check_resume_inputs
 
     buffer, parent = tmp_path / "b.npz", tmp_path / "p.pt"
     buffer.write_bytes(b"buffer")

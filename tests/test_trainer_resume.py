@@ -15,7 +15,8 @@ import pytest
 
 import ppo_pnn_memento
 from pnn import load_checkpoint
-from ppo_pnn_memento import Args, resume_args, train
+from ppo_pnn_memento import Args, train
+from run_bookkeeping import resume_args
 
 ROOT = Path(__file__).resolve().parents[1]
 GAME = "BreakoutNoFrameskip-v4"

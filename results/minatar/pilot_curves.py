@@ -1,7 +1,7 @@
 """The MinAtar base-agent pilots (one seed per game, the experiment's config): which games plateau within a CPU
 budget. Reads runs/<Game>_c1_base_s1/metrics.jsonl, writes <name>.md / .json / .png beside this file (pilots.*).
 
-    python results/minatar/pilot_curves.py --runs-dir /tmp/exp/runs
+    python results/minatar/pilot_curves.py --runs-dir runs
     python results/minatar/pilot_curves.py --runs-dir runs --games Asterix Freeway --name plateau_lines
 """
 

@@ -29,6 +29,7 @@ import numpy as np
 import tyro
 
 import stats
+from pipeline_plan import whole_games_json
 from whole_games_report import draw_means_and_ecdfs
 
 # the whole-game agents in table order, and the controls Memento-PNN (score selector) is compared with
@@ -53,10 +54,6 @@ def agents_of(context: int) -> tuple[str, ...]:
 
 def pairs_of(context: int) -> tuple[tuple[str, str], ...]:
     return PAIRS if context == 2 else (*PAIRS, ("memento_pnn_score", previous_pnn(context)))
-
-
-def whole_games_file(context: int) -> str:
-    return "whole_games.json" if context == 2 else f"whole_games_c{context}.json"
 
 
 def output_stem(context: int) -> str:
@@ -115,7 +112,7 @@ def read_replicates(folder: Path, context: int = 2) -> list[dict]:
                      None)
         if train is not None and "--total-timesteps" in train["argv"]:
             r["budget"] = int(train["argv"][train["argv"].index("--total-timesteps") + 1])
-        games = sub / whole_games_file(context)
+        games = sub / whole_games_json(context)
         if r["status"] == "done" and games.is_file():
             data = read_json(games, "whole-game scores")
             r["whole_game_seed"], r["games_per_seed"] = data.get("eval_seed"), data.get("games_per_seed")
@@ -123,7 +120,7 @@ def read_replicates(folder: Path, context: int = 2) -> list[dict]:
                 r["scores"][agent] = np.asarray(a["seeds"][str(seed)], float)
                 if (a.get("column_shares") or {}).get(str(seed)):  # agent steps per column, switching agents only
                     r["shares"][agent] = a["column_shares"][str(seed)]
-            before = sub / whole_games_file(context - 1)
+            before = sub / whole_games_json(context - 1)
             if context >= 3 and before.is_file():
                 earlier = read_json(before, "whole-game scores")
                 if earlier.get("eval_seed") != data.get("eval_seed"):

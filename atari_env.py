@@ -3,7 +3,8 @@
 Each worker process drives several `ale_py.ALEInterface`s (a `_Block`) and writes observations straight into shared
 memory; the parent (`MementoAtariVectorEnv`) sends commands over pipes. The deepmind stack is SB3's: NoopReset,
 MaxAndSkip, EpisodicLife, FireReset, WarpFrame (84x84 gray, INTER_AREA) and a 4-frame stack; reward clipping is the
-parent's, for training only. States are `cloneState(include_rng=True)` serialized, stored with their observation
+parent's, for training only. v4 has no sticky actions; `repeat_action_probability` > 0 (Machado et al. 2018: 0.25) makes
+each emulator frame repeat the previous frame's action with that probability, drawn from the env's own stream. States are `cloneState(include_rng=True)` serialized, stored with their observation
 (restoreState does not redraw the screen). What the backend shares with MinAtar (the Memento reset, the episode
 counters and frame budget, the buffer, the state check) lives in memento_env. This module must not import torch: its
 worker processes stay small (numpy, cv2, gymnasium and ale_py only).
@@ -87,7 +88,8 @@ def atari_spec(env_id: str) -> AtariSpec:
     return AtariSpec(env_id=env_id, rom=rom, rom_path=rom_path, action_meanings=meanings, fire_reset=fire)
 
 
-def atari_env_info(spec: AtariSpec, frame_skip: int = 4, noop_max: int = 30) -> dict:
+def atari_env_info(spec: AtariSpec, frame_skip: int = 4, noop_max: int = 30,
+                   repeat_action_probability: float = 0.0) -> dict:
     """Json-able description; `preprocessing` holds only observation/action-affecting settings."""
     return {
         "env_id": spec.env_id,
@@ -103,7 +105,7 @@ def atari_env_info(spec: AtariSpec, frame_skip: int = 4, noop_max: int = 30) -> 
             "grayscale": True,
             "max_pool": True,
             "resize_interpolation": "INTER_AREA",
-            "repeat_action_probability": 0.0,
+            "repeat_action_probability": float(repeat_action_probability),  # v4: 0 (no sticky actions)
             "full_action_space": False,
             "fire_reset": bool(spec.fire_reset),
         },
@@ -114,8 +116,9 @@ def env_info_for(env_id: str, preprocessing: dict | None = None) -> tuple[dict, 
     """The env_info this backend builds now for `env_id` with a checkpoint's `preprocessing` settings, and the
     make_vector_env keyword arguments that reproduce them (game_backends.env_info_for)."""
     p = preprocessing or {}
-    kwargs = {"noop_max": int(p.get("noop_max", 30)), "frame_skip": int(p.get("frame_skip", 4))}
-    return atari_env_info(atari_spec(env_id), kwargs["frame_skip"], kwargs["noop_max"]), kwargs
+    kwargs = {"noop_max": int(p.get("noop_max", 30)), "frame_skip": int(p.get("frame_skip", 4)),
+              "repeat_action_probability": float(p.get("repeat_action_probability", 0.0))}
+    return atari_env_info(atari_spec(env_id), **kwargs), kwargs
 
 
 def observation_shape(env_id: str) -> tuple[int, int, int]:
@@ -137,20 +140,22 @@ class _Config:
     max_episode_frames: int
     fire_after_life_loss: bool  # full games: press FIRE for the agent after a lost life (as training's soft reset)
     seed: int
+    repeat_action_probability: float = 0.0  # sticky actions per emulator frame (v4: 0)
 
 
 class _Game:
     """One emulator plus its episode bookkeeping (an episode = a whole game, all lives)."""
 
-    __slots__ = ("ale", "pristine", "actions", "noop_rng", "memento_rng", "lives", "ep")
+    __slots__ = ("ale", "pristine", "actions", "noop_rng", "memento_rng", "sticky_rng", "held", "lives", "ep")
 
     def __init__(self, rom_path: str, seed: int, env_index: int, ale: ale_py.ALEInterface | None = None,
                  pristine: ale_py.ALEState | None = None):
-        # per-env streams from (seed, env index): ALE seed, no-op counts, Memento start-state sampling. A reseed
+        # per-env streams from (seed, env index): ALE seed, no-op counts, Memento start-state sampling, sticky
+        # actions (ours, not the ALE's: its RNG is part of a state, so a restored state would replay one future). A reseed
         # keeps the emulator (`ale`, rewound to its `pristine` state as loaded, so that its states' bytes do not
         # depend on the games it played before): a new one costs ~0.4 s (loadROM), and with
         # repeat_action_probability 0 its RNG plays no part in a game (the no-ops come from noop_rng)
-        ss_ale, ss_noop, ss_mem = np.random.SeedSequence([int(seed), int(env_index)]).spawn(3)
+        ss_ale, ss_noop, ss_mem, ss_sticky = np.random.SeedSequence([int(seed), int(env_index)]).spawn(4)
         if ale is None:
             ale = _new_ale(rom_path, int(ss_ale.generate_state(1)[0]))
             pristine = ale.cloneState(include_rng=True)
@@ -160,6 +165,8 @@ class _Game:
         self.actions = self.ale.getMinimalActionSet()
         self.noop_rng = np.random.Generator(np.random.PCG64(ss_noop))
         self.memento_rng = np.random.Generator(np.random.PCG64(ss_mem))
+        self.sticky_rng = np.random.Generator(np.random.PCG64(ss_sticky))
+        self.held = 0  # index of the action the emulator plays now (NOOP after a reset, as the ALE's)
         self.lives = self.ale.lives()
         self.ep = Episode()
 
@@ -192,10 +199,15 @@ class _Block:
 
     # -- primitive pieces of the deepmind stack -------------------------------------------------------------
     def _skip(self, g: _Game, action: int) -> tuple[float, int]:
-        """MaxAndSkip: repeat `action` frame_skip frames, sum raw rewards; screen max of last two in self.fb0."""
-        ale, act, skip = g.ale, g.actions[action], self.cfg.frame_skip
+        """MaxAndSkip: repeat `action` frame_skip frames, sum raw rewards; screen max of last two in self.fb0. With
+        sticky actions each frame keeps the previous frame's action with probability repeat_action_probability."""
+        ale, act, skip, p = g.ale, g.actions[action], self.cfg.frame_skip, self.cfg.repeat_action_probability
         reward, frames, fb0 = 0.0, 0, self.fb0
+        sticks = g.sticky_rng.random(skip) < p if p > 0 else None
         for f in range(skip):
+            if sticks is not None:
+                g.held = g.held if sticks[f] else action
+                act = g.actions[g.held]
             reward += ale.act(act)
             frames += 1
             if f == skip - 2:
@@ -237,6 +249,7 @@ class _Block:
         for _ in range(10):  # a game that ends during its own reset is restarted (as SB3 does)
             ale.reset_game()
             g.ep.new_game()
+            g.held = 0
             ok = True
             noops = int(g.noop_rng.integers(1, self.cfg.noop_max + 1)) if self.cfg.noop_max > 0 else 0
             for _ in range(noops):
@@ -257,8 +270,8 @@ class _Block:
         self._fill(i, frame)
 
     def _memento_reset(self, i: int, g: _Game) -> None:
-        """memento_env.memento_reset from the buffer in shared memory. The restored ALE RNG drives only sticky
-        actions, which v4 turns off: the future depends on the agent's actions alone (no fresh future needed)."""
+        """memento_env.memento_reset from the buffer in shared memory. Sticky actions, if on, come from the env's own
+        stream (a fresh future per reset); without them the future depends on the agent's actions alone."""
         m = self.memento
 
         def restore(k: int) -> None:
@@ -266,6 +279,7 @@ class _Block:
             # restoreState does not refresh the screen: the first obs is the stored stack, never the screen
             self.sh["obs"][i] = self.m_obs[k]
             g.lives = int(m["rows"].lives[k])
+            g.held = 0
 
         memento_reset(g.ep, m["rows"], g.memento_rng, restore)
 
@@ -329,7 +343,8 @@ class _Block:
                 "lives": int(g.lives),
                 **g.ep.state_fields(),
                 # the per-env no-op and start-state streams, so a resumed run replays the same future resets
-                "rng_state": {"noop": g.noop_rng.bit_generator.state, "memento": g.memento_rng.bit_generator.state},
+                "rng_state": {"noop": g.noop_rng.bit_generator.state, "memento": g.memento_rng.bit_generator.state,
+                              "sticky": g.sticky_rng.bit_generator.state, "held": int(g.held)},
             })
         return out
 
@@ -343,6 +358,9 @@ class _Block:
             if "rng_state" in s:
                 g.noop_rng.bit_generator.state = s["rng_state"]["noop"]
                 g.memento_rng.bit_generator.state = s["rng_state"]["memento"]
+                if "sticky" in s["rng_state"]:  # states cloned before sticky actions existed keep the env's stream
+                    g.sticky_rng.bit_generator.state = s["rng_state"]["sticky"]
+                    g.held = int(s["rng_state"]["held"])
 
 
 _SHARED_FIELDS = {  # name -> (dtype, per-env shape)
@@ -447,19 +465,22 @@ class MementoAtariVectorEnv(VectorEnv):
 
     def __init__(self, env_id: str, num_envs: int, seed: int, *, memento_buffer=None, episodic_life: bool = True,
                  clip_rewards: bool = True, max_episode_frames: int = 108_000, noop_max: int = 30,
-                 frame_skip: int = 4, num_workers: int | None = None, fire_after_life_loss: bool = False):
+                 frame_skip: int = 4, num_workers: int | None = None, fire_after_life_loss: bool = False,
+                 repeat_action_probability: float = 0.0):
         self._procs, self._conns, self._blocks = [], [], []
         self.closed = False
         if int(num_envs) < 1:
             raise EnvError(f"num_envs is {num_envs}, expected >= 1")
         if int(frame_skip) < 1:
             raise EnvError(f"frame_skip is {frame_skip}, expected >= 1")
+        if not 0.0 <= float(repeat_action_probability) < 1.0:
+            raise EnvError(f"repeat_action_probability is {repeat_action_probability}, expected a probability in [0, 1)")
         self.spec_atari = atari_spec(env_id)
         self.num_envs = int(num_envs)
         self.env_id = env_id
         self.seed = int(seed)
         self.clip_rewards = bool(clip_rewards)
-        self.env_info = {**atari_env_info(self.spec_atari, frame_skip, noop_max),
+        self.env_info = {**atari_env_info(self.spec_atari, frame_skip, noop_max, repeat_action_probability),
                          "max_episode_frames": int(max_episode_frames), "frame_cap_counts": FRAME_CAP_COUNTS}
         self.single_observation_space = gym.spaces.Box(0, 255, (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE), np.uint8)
         self.single_action_space = gym.spaces.Discrete(self.spec_atari.num_actions)
@@ -469,7 +490,8 @@ class MementoAtariVectorEnv(VectorEnv):
         cfg = _Config(rom_path=self.spec_atari.rom_path, fire_reset=self.spec_atari.fire_reset,
                       frame_skip=int(frame_skip), noop_max=int(noop_max), episodic_life=bool(episodic_life),
                       max_episode_frames=int(max_episode_frames), seed=self.seed,
-                      fire_after_life_loss=bool(fire_after_life_loss))
+                      fire_after_life_loss=bool(fire_after_life_loss),
+                      repeat_action_probability=float(repeat_action_probability))
         self._ctx = mp.get_context("spawn")
         self._shared = _alloc_shared(self._ctx, self.num_envs)
         self._sh = _views(self._shared)

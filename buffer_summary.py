@@ -30,6 +30,8 @@ SUMMARY_KEYS = {  # every key of <stem>.summary.json (README "The evaluator" lis
     "truncated_idle_agent_steps": "of those, agent steps since their last nonzero reward (an agent idling to the cap)",
     "max_frames": "the frame cap per episode",
     "episodes_max_at_step_0": "episodes that never rose above their start (their start state is kept)",
+    "distinct_games": "episodes that differ in (score, agent steps, frames): copies of one game count once (Atari v4 "
+    "games from the real start differ only by their 1-30 no-ops, unless --repeat-action-probability)",
     "column_policy, column_share, episodes_reaching_column, per_episode": "--policy score|learned only: which "
     "selector, each column's share of the steps, games in which each column acted, per-episode score/switches",
 }
@@ -55,6 +57,7 @@ def make_summary(provenance: dict, buffer_path: str | Path) -> dict:
         "truncated_idle_agent_steps": _stats(idle) if len(idle) else None,
         "max_frames": provenance["max_episode_frames"],
         "episodes_max_at_step_0": int(np.sum(np.asarray(table["max_agent_step"]) == 0)),
+        "distinct_games": len(set(zip(table["score"], table["agent_steps"], table["frames"]))),
         **whole_game_summary(provenance, table),
     }
 
@@ -93,5 +96,6 @@ def format_summary(summary: dict) -> str:
         + (f" (idle for a median {summary['truncated_idle_agent_steps']['median']:,.0f} agent steps since their last "
            f"reward{'; --fire-after-life-loss saves that compute' if summary['episodes_truncated'] else ''})"
            if summary.get("truncated_idle_agent_steps") else "") + "   "
-        f"max at step 0 (start state kept): {summary['episodes_max_at_step_0']}",
+        f"max at step 0 (start state kept): {summary['episodes_max_at_step_0']}   "
+        f"distinct games: {summary['distinct_games']}",
     ])

@@ -91,7 +91,8 @@ UNIFORM_BLOCK = 1024  # exploration uniforms drawn per episode generator call (p
 _signals_received: list[int] = []  # signals caught by main() while evaluating
 # settings that decide which episodes a buffer holds; shards must agree on all of them to be merged
 SETTING_KEYS = ("env_id", "checkpoint_sha256", "column", "policy", "epsilon", "seed", "num_episodes",
-                "max_episode_frames", "source_buffer_sha256", "num_shards")
+                "max_episode_frames", "source_buffer_sha256", "num_shards", "repeat_action_probability",
+                "fire_after_life_loss")
 
 
 class EvaluatorError(ValueError):
@@ -141,6 +142,9 @@ class Args:
     """--policy learned: the probe file written by column_selector.py for this checkpoint"""
     switch_patience: int = 10
     """--policy learned: steps the probe must name another column in a row before it acts (hysteresis)"""
+    repeat_action_probability: float | None = None
+    """Atari: sticky actions in these games (Machado et al. 2018: 0.25), so that games from the real start are
+    independent (v4 games differ only by 1-30 no-ops); unset: as the checkpoint trained (v4: 0)"""
     fire_after_life_loss: bool = False
     """Atari: press FIRE for the agent after a lost life, as training's EpisodicLife reset does. Off as in the thesis
     (App. B: a greedy agent that never learned FIRE idles to the frame cap; epsilon escapes it); saves compute"""
@@ -604,6 +608,28 @@ class Setup:
     make_selector: Callable[[int], object] | None = None  # whole-game policies: num_slots -> a column selector
 
 
+def atari_game_settings(args: Args, env_id: str, backend_kwargs: dict) -> dict:
+    """The evaluator's Atari-only settings on top of the checkpoint's env: sticky actions, FIRE after a lost life."""
+    settings = {}
+    if args.repeat_action_probability is not None:
+        if not memento_env.is_atari_id(env_id):
+            raise EvaluatorError(f"--repeat-action-probability: {env_id} is a MinAtar game, whose sticky actions are "
+                                 f"the checkpoint's preprocessing.sticky_action_prob; expected an Atari game")
+        if not 0.0 <= args.repeat_action_probability < 1.0:
+            raise EvaluatorError(f"--repeat-action-probability is {args.repeat_action_probability}, expected a "
+                                 f"probability in [0, 1)")
+        trained = backend_kwargs["repeat_action_probability"]
+        if args.memento_buffer is not None and args.repeat_action_probability != trained:
+            raise EvaluatorError(f"--repeat-action-probability {args.repeat_action_probability}: applies to games "
+                                 f"from the real start, expected no --memento-buffer (its states' env has {trained})")
+        settings["repeat_action_probability"] = float(args.repeat_action_probability)
+    if args.fire_after_life_loss:
+        if not memento_env.is_atari_id(env_id):
+            raise EvaluatorError(f"--fire-after-life-loss: {env_id} has no lives to lose, expected an Atari game")
+        settings["fire_after_life_loss"] = True
+    return settings
+
+
 def prepare(args: Args) -> Setup:
     """Validate every input and load the model; raises a one-line ValueError subclass on bad input."""
     if args.num_episodes < 1:
@@ -653,10 +679,7 @@ def prepare(args: Args) -> Setup:
     check_same_game(env_info, current_env_info, f"{ckpt_path} (field 'env')")
     env_kwargs = {"episodic_life": False, "clip_rewards": False,  # full games, raw scores (Sec. 3.3.1)
                   "max_episode_frames": args.max_episode_frames, **backend_kwargs}
-    if args.fire_after_life_loss:
-        if not memento_env.is_atari_id(env_id):
-            raise EvaluatorError(f"--fire-after-life-loss: {env_id} has no lives to lose, expected an Atari game")
-        env_kwargs["fire_after_life_loss"] = True
+    env_kwargs.update(atari_game_settings(args, env_id, backend_kwargs))
     trained_on = trained_buffer_sha256(ckpt, column, num_columns)
     make_selector, selection = None, {"column_policy": args.policy}
     if args.policy != "column":  # whole games from the real start; the selector picks the acting column
@@ -688,7 +711,8 @@ def prepare(args: Args) -> Setup:
         "policy": "sample" if args.sample else "epsilon-greedy", "epsilon": None if args.sample else args.epsilon,
         "seed": args.seed, "num_episodes": args.num_episodes, "max_episode_frames": args.max_episode_frames,
         "num_shards": args.num_shards, "shard_index": args.shard_index, **source,
-        "frame_cap_counts": memento_env.FRAME_CAP_COUNTS, "fire_after_life_loss": bool(args.fire_after_life_loss), "from_reset": bool(column >= 2 and args.memento_buffer is None),
+        "frame_cap_counts": memento_env.FRAME_CAP_COUNTS, "fire_after_life_loss": bool(args.fire_after_life_loss),
+        "repeat_action_probability": env_kwargs.get("repeat_action_probability"), "from_reset": bool(column >= 2 and args.memento_buffer is None),
         "foreign_buffer": bool(args.memento_buffer is not None and source["source_buffer_sha256"] != trained_on),
         "num_envs": args.num_envs, "env_groups": len(group_sizes(args.num_envs, args.env_groups)),
         "device": str(device), "partial": False, **selection,

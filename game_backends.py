@@ -53,7 +53,7 @@ def make_vector_env(env_id: str, num_envs: int, seed: int, *, memento_buffer: st
                     episodic_life: bool = True, clip_rewards: bool = True, max_episode_frames: int = 108_000,
                     noop_max: int = 30, frame_skip: int = 4, num_workers: int | None = None,
                     sticky_action_prob: float = 0.1, difficulty_ramping: bool = True,
-                    fire_after_life_loss: bool = False):
+                    fire_after_life_loss: bool = False, repeat_action_probability: float = 0.0):
     """Atari `*NoFrameskip-v4` -> deepmind-stack atari_env.MementoAtariVectorEnv; `MinAtar/<Game>-v1` ->
     minatar_env.MinAtarVectorEnv (sticky_action_prob, difficulty_ramping: MinAtar's settings; episodic_life,
     noop_max, frame_skip, num_workers: Atari's); 1-D-obs gymnasium ids -> gym_env.GymVectorEnv.
@@ -65,6 +65,7 @@ def make_vector_env(env_id: str, num_envs: int, seed: int, *, memento_buffer: st
     state (the frame cap counts those). `memento_buffer` may also be an already loaded MementoBuffer.
     num_workers: None = min(num_envs, cpu count); 0 = run in-process. fire_after_life_loss (Atari, full games): the
     NOOP + FIRE that training's EpisodicLife soft reset injects after a lost life, also without episodic_life.
+    repeat_action_probability (Atari): sticky actions per emulator frame (v4: 0; Machado et al. 2018: 0.25).
     """
     if is_minatar_id(env_id):
         from minatar_env import MinAtarVectorEnv
@@ -79,7 +80,8 @@ def make_vector_env(env_id: str, num_envs: int, seed: int, *, memento_buffer: st
                                      episodic_life=episodic_life, clip_rewards=clip_rewards,
                                      max_episode_frames=max_episode_frames, noop_max=noop_max,
                                      frame_skip=frame_skip, num_workers=num_workers,
-                                     fire_after_life_loss=fire_after_life_loss)
+                                     fire_after_life_loss=fire_after_life_loss,
+                                     repeat_action_probability=repeat_action_probability)
     if memento_buffer is not None:
         raise EnvError(f"env id {env_id!r}: a Memento buffer needs an Atari '<Game>{ATARI_SUFFIX}' or a "
                        f"'MinAtar/<Game>-v1' id")

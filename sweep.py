@@ -135,15 +135,21 @@ def run_pipelines(args: plan.Args, out: Path, folders: dict[str, Path], commands
     at_once = args.games_at_once or (1 if args.launcher == "local" else len(folders))
     what = "games" if record_name == "sweep.json" else "replicates (base seeds)"
     print(f"sweep {out}: {len(folders)} {what}, {at_once} at a time", flush=True)
-    pending, running, interrupts = list(folders), {}, []
+    pending, running, interrupts, forwarded = list(folders), {}, [], {}
+
+    def forward(g: str):
+        """One SIGINT per signal so far to game g's pipeline (its own process group)."""
+        while forwarded.get(g, 0) < len(interrupts):
+            forwarded[g] = forwarded.get(g, 0) + 1
+            try:
+                os.killpg(running[g][0].pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
 
     def on_signal(signum, frame):
         interrupts.append(signum)
-        for proc, _ in running.values():  # one SIGINT per signal to each game's pipeline (its own process group)
-            try:
-                os.killpg(proc.pid, signal.SIGINT)
-            except ProcessLookupError:
-                pass
+        for g in list(running):
+            forward(g)
         print(f"\nstop requested: forwarded to {len(running)} game pipeline(s), waiting for them", file=sys.stderr,
               flush=True)
 
@@ -167,6 +173,7 @@ def run_pipelines(args: plan.Args, out: Path, folders: dict[str, Path], commands
             while pending and len(running) < at_once and not interrupts:
                 g = pending.pop(0)
                 running[g] = start(g)
+                forward(g)  # a signal that came while it was starting reaches it too
             for g, (proc, reader) in list(running.items()):
                 if proc.poll() is None:
                     continue

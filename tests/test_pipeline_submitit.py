@@ -334,3 +334,27 @@ def test_sweep_flags_reproduce_every_setting():
     assert argv[:2] == [sys.executable, str(ROOT / "pipeline.py")]
     parsed = tyro.cli(pipeline.Args, args=argv[2:])
     assert parsed == pipeline.dataclasses.replace(args, env_id=GAME, out="sweep/x", env_ids=(), games_at_once=0)
+
+
+def test_a_stop_while_a_pipeline_starts_reaches_that_pipeline(tmp_path, monkeypatch):
+    """A Ctrl-C that arrives after a game's pipeline process exists but before the sweep records it as running is
+    forwarded to it as soon as it is recorded (before, it reached nobody, and the sweep waited for the game's end)."""
+    child = ("import signal, sys, time\n"
+             "signal.signal(signal.SIGINT, lambda *a: sys.exit(130))\n"
+             "print('ready', flush=True)\n"
+             "time.sleep(120)\n")
+    real_popen = subprocess.Popen
+
+    def popen_then_stop(*a, **kw):
+        proc = real_popen(*a, **kw)
+        assert proc.stdout.readline().strip() == "ready"  # its handler is in place
+        os.kill(os.getpid(), signal.SIGINT)  # the sweep's handler runs here, before start() returns
+        return proc
+
+    monkeypatch.setattr(subprocess, "Popen", popen_then_stop)
+    folders = {"g": tmp_path / "g"}
+    t0 = time.time()
+    code = sweep.run_pipelines(pipeline.Args(report=False), tmp_path, folders, {"g": [sys.executable, "-c", child]},
+                               "sweep.json", sweep.plan.REPORT)
+    assert code == 130 and time.time() - t0 < 60
+    assert json.loads((tmp_path / "sweep.json").read_text())["games"]["g"]["status"] == "interrupted"

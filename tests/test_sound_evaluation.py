@@ -98,6 +98,58 @@ def test_two_memento_resets_into_one_state_have_different_futures_restores_repla
     assert np.array_equal(replay[0], replay[1])
 
 
+BREAKOUT = "BreakoutNoFrameskip-v4"
+
+
+@pytest.mark.parametrize("sticky", [0.0, 0.25])
+def test_atari_sticky_actions_give_a_memento_reset_its_own_future_and_a_restore_replays_it(tmp_path, sticky):
+    # v4 (no sticky actions): a restored Atari state has one future given the actions, so games from one state are
+    # copies; --repeat-action-probability 0.25 draws each frame's stickiness from the env's own stream
+    envs = gb.make_vector_env(BREAKOUT, 1, 3, clip_rewards=False, episodic_life=False, num_workers=0,
+                              repeat_action_probability=sticky)
+    envs.reset(seed=3)
+    trajectory(envs, [1] + [2, 2, 3, 3] * 5)  # FIRE, then move: the ball is in play
+    state, info = envs.clone_states([0])[0], envs.env_info
+    envs.close()
+    assert info["preprocessing"]["repeat_action_probability"] == sticky
+    path = tmp_path / "one_state.npz"
+    me.MementoBuffer.from_states([state], [0.0], info, {"source": "test"}).save(path)
+    actions = [2, 3, 3, 2, 2, 2, 3, 3, 3, 3] * 6
+    memento = gb.make_vector_env(BREAKOUT, 4, 11, memento_buffer=path, clip_rewards=False, episodic_life=False,
+                                 num_workers=0, repeat_action_probability=sticky)
+    memento.reset(seed=11)
+    futures = trajectory(memento, actions)
+    memento.close()
+    assert len({futures[i].tobytes() for i in range(4)}) == (1 if sticky == 0 else 4)
+    exact = gb.make_vector_env(BREAKOUT, 2, 0, clip_rewards=False, episodic_life=False, num_workers=0,
+                               repeat_action_probability=sticky)
+    exact.reset(seed=0)
+    exact.restore_states([0, 1], [state, state])  # the clone holds the sticky stream: one exact future
+    replay = trajectory(exact, actions)
+    exact.close()
+    assert np.array_equal(replay[0], replay[1])
+
+
+def test_the_evaluator_plays_atari_with_sticky_actions_and_counts_distinct_games(tmp_path):
+    info, _ = gb.env_info_for(BREAKOUT)
+    torch.manual_seed(0)
+    model = PNN((4, 84, 84), info["num_actions"], 1, seed=0)
+    save_checkpoint(tmp_path / "c.pt", model, env=info, column=1, lineage={"mode": "base"})
+    setup = ev.prepare(ev.Args(checkpoint=str(tmp_path / "c.pt"), output=str(tmp_path / "b.npz"), num_episodes=2,
+                               num_envs=2, env_groups=1, seed=1, epsilon=0.0, max_episode_frames=200,
+                               repeat_action_probability=0.25))
+    assert setup.provenance["repeat_action_probability"] == 0.25
+    results, _ = ev.evaluate(setup, progress=False)
+    summary = ev.make_summary({**setup.provenance, "episodes": ev.episode_table(results)}, tmp_path / "b.npz")
+    twice = ev.make_summary({**setup.provenance, "episodes": ev.episode_table(results + results)}, tmp_path / "b.npz")
+    assert summary["episodes"] == 2 and twice["episodes"] == 4
+    assert twice["distinct_games"] == summary["distinct_games"] >= 1  # a copy of a game counts once
+    assert f"distinct games: {summary['distinct_games']}" in ev.format_summary(summary)
+    with pytest.raises(ev.EvaluatorError, match="--repeat-action-probability: MinAtar/Seaquest-v1 is a MinAtar"):
+        ev.prepare(ev.Args(checkpoint=str(sharp_checkpoint(tmp_path / "m.pt")), output=str(tmp_path / "m.npz"),
+                           repeat_action_probability=0.25))
+
+
 def test_a_restored_minatar_env_continues_exactly_through_its_next_resets():
     envs = gb.make_vector_env(SEAQUEST, 3, 4, clip_rewards=False)
     envs.reset(seed=4)

@@ -79,6 +79,14 @@ from pipeline_plan import (FORMAT_VERSION, TRAINER, Args, NoPlateauError, Pipeli
 
 
 # ----- the pipeline -------------------------------------------------------------------------------------------
+def stage_settings(argv: list[str]) -> list[str]:
+    """What a done stage's command must keep to stay done: the script's name and its flags. The interpreter and the
+    clone's folder may differ (a moved checkout continues), and so may --torch-threads, which --parallel sets."""
+    flags = argv[2:]
+    kept = [a for i, a in enumerate(flags) if a != "--torch-threads" and (i == 0 or flags[i - 1] != "--torch-threads")]
+    return [Path(argv[1]).name, *kept]
+
+
 class Pipeline:
     def __init__(self, args: Args, out: Path, record: dict | None, dry_run: bool):
         self.args, self.out, self.dry_run = args, out, dry_run
@@ -141,13 +149,12 @@ class Pipeline:
         run_dir = self.out / "runs" / stage.name
         cmd = self.commands.fresh_command(stage)
         if r["status"] == "done":
-            # the interpreter and the clone's folder may differ (a moved checkout continues), the flags may not
-            if [Path(r["argv"][1]).name, *r["argv"][2:]] != [Path(cmd[1]).name, *cmd[2:]]:
-                i = next(i for i, (a, b) in enumerate(zip([*r["argv"], ""], [*cmd, ""]))
-                         if i and (a != b if i > 1 else Path(a).name != Path(b).name))
-                raise PipelineError(f"stage {stage.name} ran with `{shlex.join(r['argv'][i - 1:i + 1])}`, this "
-                                    f"invocation plans `{shlex.join(cmd[i - 1:i + 1])}` ({r['log']} has its full "
-                                    f"command): the settings differ; use the original flags or a new --out")
+            ran, plans = stage_settings(r["argv"]), stage_settings(cmd)
+            if ran != plans:
+                i = next(i for i, (a, b) in enumerate(zip([*ran, ""], [*plans, ""])) if a != b)
+                raise PipelineError(f"stage {stage.name} ran with `{shlex.join(ran[max(i - 1, 0):i + 1])}`, this "
+                                    f"invocation plans `{shlex.join(plans[max(i - 1, 0):i + 1])}` ({r['log']} has its "
+                                    f"full command): the settings differ; use the original flags or a new --out")
             problem = files_match(self.out, r.get("outputs", {})) or files_match(self.out, r.get("inputs", {}))
             if problem is None:
                 return "skip", r["argv"]

@@ -115,7 +115,7 @@ class StageCommands:
             return self.with_threads([self.p.python, str(EVALUATOR), *self.whole_game_flags(stage),
                                       "--num-episodes", str(a.whole_games), "--seed", str(a.whole_game_seed),
                                       "--output", whole_game_output(stage.agent, stage.seed, stage.context)],
-                                     a.eval_args)
+                                     f"{a.eval_args} {a.whole_game_args}".strip())
         cmd = [self.p.python, str(TRAINER), "--env-id", a.env_id, "--seed", str(stage.seed), "--run-name", stage.name]
         if stage.agent == "base":
             cmd += ["--total-timesteps", str(a.base_timesteps), "--stop-on-plateau"]

@@ -22,6 +22,7 @@ from typing import Literal
 import tyro
 
 import stage_jobs
+from memento_env import is_atari_id
 
 ROOT = Path(__file__).resolve().parent
 TRAINER = ROOT / "ppo_pnn_memento.py"
@@ -96,6 +97,9 @@ class Args:
     (the bases' commands, and so their finished runs, stay as they were)"""
     eval_args: str = ""
     """flags appended to every evaluation command (shell syntax), e.g. '--num-envs 16'"""
+    whole_game_args: str = ""
+    """flags appended after --eval-args to the whole-game test's commands only, e.g. '--repeat-action-probability
+    0.25' (Atari: sticky actions, so that the test games are independent; the buffers stay the v4 env's)"""
     probe_args: str = ""
     """flags appended to every column_selector.py command (the learned selector's probe), e.g.
     '--episodes-per-context 16'"""
@@ -296,15 +300,22 @@ def check_args(args: Args) -> None:
                         ("--eval-episodes", args.eval_episodes), ("--parallel", args.parallel)):
         if value < 1:
             raise PipelineError(f"{flag} {value}: expected >= 1")
-    for flag in ("train_args", "context_train_args", "eval_args", "probe_args"):
+    for flag in ("train_args", "context_train_args", "eval_args", "whole_game_args", "probe_args"):
         try:
             shlex.split(getattr(args, flag))
         except ValueError as e:
             raise PipelineError(f"--{flag.replace('_', '-')} {getattr(args, flag)!r}: not shell syntax ({e})")
-    for flag in ("eval_args", "probe_args"):
+    for flag in ("eval_args", "whole_game_args", "probe_args"):
         if "--seed" in shlex.split(getattr(args, flag)):
             raise PipelineError(f"--{flag.replace('_', '-')} sets --seed: the pipeline sets each evaluation's seed, "
                                 f"expected --buffer-seed, --select-seed, --whole-game-seed or --probe-seed instead")
+    sticky = "--repeat-action-probability"
+    if sticky in shlex.split(args.eval_args) + shlex.split(args.whole_game_args) and not is_atari_id(args.env_id):
+        raise PipelineError(f"{sticky}: {args.env_id} is not an Atari game (MinAtar's sticky actions are on in "
+                            f"training and test alike), expected an Atari '<Game>NoFrameskip-v4' id")
+    if sticky in shlex.split(args.eval_args) and args.contexts >= 2:
+        raise PipelineError(f"--eval-args sets {sticky}: the buffers of contexts >= 2 are made from Memento states, "
+                            f"which keep their env's setting; expected it in --whole-game-args (the test games)")
     if args.context_budget_multiple < 0:
         raise PipelineError(f"--context-budget-multiple {args.context_budget_multiple}: expected >= 0 (0: "
                             f"--context-timesteps)")
@@ -431,6 +442,8 @@ def check_stage_flags(args: Args) -> None:
     checks = (("--train-args", args.train_args, "ppo_pnn_memento", ppo_pnn_memento.parse_args),
               ("--context-train-args", args.context_train_args, "ppo_pnn_memento", ppo_pnn_memento.parse_args),
               ("--eval-args", args.eval_args, "evaluate_memento_buffer", evaluate_memento_buffer.parse_args),
+              ("--whole-game-args", args.whole_game_args, "evaluate_memento_buffer",
+               evaluate_memento_buffer.parse_args),
               ("--probe-args", args.probe_args, "column_selector",
                lambda a: tyro.cli(column_selector.Args, args=["--checkpoint", "x.pt", "--output", "x.pt", *a])))
     for flag, extra, script, parse in checks:
@@ -453,7 +466,7 @@ def check_stage_flags(args: Args) -> None:
                                 f"{t.num_minibatches} (set them in --train-args)")
 
 
-EXTRA_FLAG_OPTIONS = ("--train-args", "--context-train-args", "--eval-args", "--probe-args")
+EXTRA_FLAG_OPTIONS = ("--train-args", "--context-train-args", "--eval-args", "--whole-game-args", "--probe-args")
 
 
 def check_flag_values(given: list[str]) -> None:
@@ -475,7 +488,7 @@ HELP_SECTIONS = {"env_id": ("protocol", "The protocol (Sec. 3.3.1): game, contex
                  "env_ids": ("sweep", "Several pipelines side by side (sweep.py)")}
 HELP_UNSET = {"out": "runs/<env>__pipeline__<unix time>"}
 METAVARS = {"out": "PATH", "train_args": "'FLAGS'", "context_train_args": "'FLAGS'", "eval_args": "'FLAGS'",
-            "probe_args": "'FLAGS'", "env_id": "ID", "env_ids": "ID [ID ...]"}
+            "whole_game_args": "'FLAGS'", "probe_args": "'FLAGS'", "env_id": "ID", "env_ids": "ID [ID ...]"}
 
 
 def parse_args(argv: list[str] | None, description: str) -> Args:

@@ -234,7 +234,7 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
     argv = [sys.executable, str(ROOT / "pipeline.py"), "--env-id", GAME, "--contexts", "3", "--base-seeds", "3", "4",
             "--seeds", "1", "2", "--baselines", "--base-timesteps", "5000", "--context-timesteps", "7000",
             "--eval-episodes", "9", "--out", str(out), "--train-args=--num-envs 8 --wandb-mode disabled",
-            "--eval-args=--num-envs 16", "--dry-run"]
+            "--eval-args=--num-envs 16", "--whole-game-args=--max-episode-frames 5000", "--dry-run"]
     result = run_to_end(argv)
     assert result.returncode == 0, result.stderr
     assert not out.exists()  # nothing written
@@ -258,7 +258,8 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
             continue
         if name.startswith(("wg_", "stack_", "probe_")):
             if name.startswith("wg_"):  # whole games: the test seed, never a buffer's
-                assert f["--seed"] == "1000" and f["--num-episodes"] == "200" and cmd[-2:] == ["--num-envs", "16"]
+                assert f["--seed"] == "1000" and f["--num-episodes"] == "200"
+                assert cmd[-4:] == ["--num-envs", "16", "--max-episode-frames", "5000"]  # --whole-game-args: here only
                 assert f["--output"].startswith("whole_games/")
             if name.startswith("wg_memento_pnn_"):
                 assert f["--checkpoint"] == f"runs/c2_memento_pnn_s{name[-1]}/latest.pt"
@@ -370,6 +371,9 @@ def test_bad_input_is_one_line_error(tmp_path):
                            (["--whole-game-seed", "1"], "--whole-game-seed 1: is also --buffer-seed"),
                            (["--whole-game-seed", "1500"], "is also --probe-seed"),
                            (["--eval-args=--seed 3"], "--eval-args sets --seed"),
+                           (["--eval-args=--repeat-action-probability 0.25"], "expected it in --whole-game-args"),
+                           (["--env-id", "MinAtar/Breakout-v1", "--whole-game-args=--repeat-action-probability 0.25"],
+                            "MinAtar/Breakout-v1 is not an Atari game"),
                            (["--env-id", "MinAtar/Brekout-v1"], "expected 'MinAtar/<Game>-v1'"),
                            (["--train-args=--num-env 3"], "not flags of ppo_pnn_memento.py")):
         result = run_to_end([sys.executable, str(ROOT / "pipeline.py"), "--out", str(tmp_path / "x"), *extra])
@@ -378,3 +382,15 @@ def test_bad_input_is_one_line_error(tmp_path):
         assert not (tmp_path / "x").exists()  # nothing written before the input is known to be good
     result = run_to_end([sys.executable, str(ROOT / "report.py"), str(tmp_path)])
     assert result.returncode != 0 and result.stderr.strip().startswith("error:") and "Traceback" not in result.stderr
+
+
+def test_a_done_stage_stays_done_when_only_its_interpreter_folder_or_threads_differ():
+    # --parallel 2 gives each stage --torch-threads 1 where --parallel 1 gave none: a rerun with it must not refuse
+    # the done stages (it did: "stage probe_s2 ran with `500`, this invocation plans `500 --torch-threads`")
+    from pipeline import stage_settings
+
+    ran = ["/venv/bin/python", "/old/clone/column_selector.py", "--checkpoint", "c.pt", "--seed", "500"]
+    assert stage_settings(ran) == stage_settings(["python3", "/new/clone/column_selector.py", "--checkpoint", "c.pt",
+                                                  "--seed", "500", "--torch-threads", "1"])
+    assert stage_settings(ran) != stage_settings([*ran[:-1], "501"])
+    assert stage_settings(ran) != stage_settings(["python", "/old/clone/select_checkpoint.py", *ran[2:]])

@@ -31,7 +31,8 @@ SUMMARY_KEYS = {  # every key of <stem>.summary.json (README "The evaluator" lis
     "max_frames": "the frame cap per episode",
     "episodes_max_at_step_0": "episodes that never rose above their start (their start state is kept)",
     "distinct_games": "episodes that differ in (score, agent steps, frames): copies of one game count once (Atari v4 "
-    "games from the real start differ only by their 1-30 no-ops, unless --repeat-action-probability)",
+    "games from the real start differ only by their 1-30 no-ops, unless --repeat-action-probability), and so do "
+    "different games that end alike (a lower bound)",
     "column_policy, column_share, episodes_reaching_column, per_episode": "--policy score|learned only: which "
     "selector, each column's share of the steps, games in which each column acted, per-episode score/switches",
 }

@@ -10,7 +10,7 @@ import json
 import shlex
 
 from pipeline_plan import (EVALUATOR, PNN_TOOL, PROBE, SELECTOR, STACKED_AGENTS, TRAIN_OUTPUTS, TRAINER, NoPlateauError,
-                           PipelineError, Stage, buffer_path, chain_stages, read_train_state, select_name,
+                           PipelineError, Stage, buffer_path, chain_stages, given_flags, read_train_state, select_name,
                            selection_path, sha256, stacked_checkpoint, train_name, whole_game_output)
 
 
@@ -80,7 +80,7 @@ class StageCommands:
 
     def with_threads(self, cmd: list[str], extra: str) -> list[str]:
         # several stages at once share the cores: each gets its share of torch threads unless the user set them
-        if self.p.threads is not None and "--torch-threads" not in shlex.split(extra):
+        if self.p.threads is not None and "--torch-threads" not in given_flags(extra):
             cmd = cmd + ["--torch-threads", str(self.p.threads)]
         return cmd + shlex.split(extra)
 
@@ -97,7 +97,7 @@ class StageCommands:
             cmd = [self.p.python, str(SELECTOR), "--run", f"runs/{train_name(1, 'base', stage.seed)}",
                    "--episodes", str(a.select_episodes), "--seed", str(a.select_seed),
                    "--output", selection_path(stage.seed)]
-            given = shlex.split(a.eval_args)  # of the evaluator's flags, the selection takes these two
+            given = given_flags(a.eval_args)  # of the evaluator's flags, the selection takes these two
             picked = [x for i, f in enumerate(given[:-1]) if f in ("--num-envs", "--torch-threads")
                       for x in (f, given[i + 1])]
             return self.with_threads(cmd, shlex.join(picked))

@@ -306,14 +306,14 @@ def check_args(args: Args) -> None:
         except ValueError as e:
             raise PipelineError(f"--{flag.replace('_', '-')} {getattr(args, flag)!r}: not shell syntax ({e})")
     for flag in ("eval_args", "whole_game_args", "probe_args"):
-        if "--seed" in shlex.split(getattr(args, flag)):
+        if "--seed" in given_flags(getattr(args, flag)):
             raise PipelineError(f"--{flag.replace('_', '-')} sets --seed: the pipeline sets each evaluation's seed, "
                                 f"expected --buffer-seed, --select-seed, --whole-game-seed or --probe-seed instead")
     sticky = "--repeat-action-probability"
-    if sticky in shlex.split(args.eval_args) + shlex.split(args.whole_game_args) and not is_atari_id(args.env_id):
+    if sticky in given_flags(args.eval_args) + given_flags(args.whole_game_args) and not is_atari_id(args.env_id):
         raise PipelineError(f"{sticky}: {args.env_id} is not an Atari game (MinAtar's sticky actions are on in "
                             f"training and test alike), expected an Atari '<Game>NoFrameskip-v4' id")
-    if sticky in shlex.split(args.eval_args) and args.contexts >= 2:
+    if sticky in given_flags(args.eval_args) and args.contexts >= 2:
         raise PipelineError(f"--eval-args sets {sticky}: the buffers of contexts >= 2 are made from Memento states, "
                             f"which keep their env's setting; expected it in --whole-game-args (the test games)")
     if args.context_budget_multiple < 0:
@@ -424,6 +424,13 @@ def load_record(out: Path, env_id: str) -> dict | None:
                             f"holds a {recorded_env} pipeline; continue it with --env-id {recorded_env} (its full "
                             f"command is in {out / 'logs'}), or pick a new --out for {env_id}")
     return record
+
+
+def given_flags(flags: str) -> list[str]:
+    """A stage-flags string (--eval-args etc.) as words, with `--flag=value` read as `--flag value`, so that the
+    checks and the flags the pipeline picks see either form (the stage scripts accept both)."""
+    words = shlex.split(flags)
+    return [w for word in words for w in (word.split("=", 1) if word.startswith("--") and "=" in word else [word])]
 
 
 def check_stage_flags(args: Args) -> None:

@@ -232,9 +232,12 @@ class StopFlag:
 
 
 def stop_agreed(stop: StopFlag, ranks: Ranks) -> bool:
-    """Whether to stop before the next update, the same on every rank (a signal may reach one rank first)."""
-    stop.requested = any_rank(ranks, stop.requested)
-    return stop.requested
+    """Whether to stop before the next update, the same on every rank (a signal may reach one rank first). A signal
+    that lands while a rank waits in the agreement keeps its request for the next one (assigning the agreed value
+    lost it: ranks waiting in that all-reduce when torchrun forwarded a Ctrl-C ran on to the end)."""
+    agreed = any_rank(ranks, stop.requested)
+    stop.requested = stop.requested or agreed
+    return agreed
 
 
 class MetricsLog:

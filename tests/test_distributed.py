@@ -198,6 +198,25 @@ def test_interrupted_two_rank_run_resumes_to_the_uninterrupted_one(uninterrupted
     assert without_timing(read_records(latest.parent)) == without_timing(read_records(uninterrupted["run_dir"]))
 
 
+def test_a_stop_requested_while_the_ranks_agree_is_kept_for_the_next_agreement(monkeypatch):
+    # the signal handler runs when the all-reduce returns: its request came after this rank's flag was sent
+    import run_bookkeeping
+    from ranks import Ranks
+
+    stop = run_bookkeeping.StopFlag()
+    try:
+        def signal_during_all_reduce(ranks, flag):
+            stop.requested = True  # what the handler does, after `flag` (False) went to the other ranks
+            return flag
+
+        monkeypatch.setattr(run_bookkeeping, "any_rank", signal_during_all_reduce)
+        assert run_bookkeeping.stop_agreed(stop, Ranks()) is False  # every rank did this update's check on False
+        monkeypatch.undo()
+        assert run_bookkeeping.stop_agreed(stop, Ranks()) is True  # and stops at the next update boundary
+    finally:
+        stop.restore()
+
+
 def test_world_size_and_env_split_are_checked(uninterrupted, monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit, match=r"^error: --resume .*latest.pt: field 'world_size' is 2, this run has 1 "):

@@ -371,8 +371,11 @@ def test_bad_input_is_one_line_error(tmp_path):
                            (["--whole-game-seed", "1"], "--whole-game-seed 1: is also --buffer-seed"),
                            (["--whole-game-seed", "1500"], "is also --probe-seed"),
                            (["--eval-args=--seed 3"], "--eval-args sets --seed"),
+                           (["--eval-args=--seed=3"], "--eval-args sets --seed"),  # the = form too (it overrode the seed)
                            (["--eval-args=--repeat-action-probability 0.25"], "expected it in --whole-game-args"),
                            (["--env-id", "MinAtar/Breakout-v1", "--whole-game-args=--repeat-action-probability 0.25"],
+                            "MinAtar/Breakout-v1 is not an Atari game"),
+                           (["--env-id", "MinAtar/Breakout-v1", "--whole-game-args=--repeat-action-probability=0.25"],
                             "MinAtar/Breakout-v1 is not an Atari game"),
                            (["--env-id", "MinAtar/Brekout-v1"], "expected 'MinAtar/<Game>-v1'"),
                            (["--train-args=--num-env 3"], "not flags of ppo_pnn_memento.py")):

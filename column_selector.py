@@ -95,7 +95,7 @@ def lineage_buffers(ckpt: dict) -> list[dict]:
     memento_pnn stages of its lineage (newest stage = last column)."""
     stages, lineage = [], ckpt.get("lineage")
     while isinstance(lineage, dict):
-        if lineage.get("mode") in ("memento_pnn", "stacked"):  # stacked: pnn.stack_checkpoints
+        if lineage.get("mode") in ("memento_pnn", "random_column_pnn", "stacked"):  # stacked: pnn.stack_checkpoints
             stages.append({"path": lineage.get("memento_buffer"), "sha256": lineage.get("memento_buffer_sha256")})
         lineage = lineage.get("parent_lineage")
     return stages[::-1]
@@ -104,7 +104,9 @@ def lineage_buffers(ckpt: dict) -> list[dict]:
 def resolve_context_buffers(ckpt_path: str | Path, ckpt: dict, given: list[str]) -> list[str]:
     """Buffers 1..K-1 for a K-column checkpoint: the given ones (checked against the lineage's sha256) or the
     lineage's own paths (relative paths tried against the working directory and the checkpoint's run folders)."""
-    num_columns = int(ckpt["model"]["architecture"]["num_columns"])
+    arch = ckpt["model"]["architecture"]
+    # the acting columns: one that only feeds laterals (random_column_pnn's agent) has no context of its own
+    num_columns = len(arch.get("acting_columns") or range(int(arch["num_columns"])))
     expected = lineage_buffers(ckpt)
     if len(expected) != num_columns - 1:
         raise SelectorError(f"{ckpt_path}: field 'lineage' names {len(expected)} Memento-PNN buffer(s), expected "

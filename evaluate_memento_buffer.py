@@ -428,7 +428,8 @@ class EnvGroup:
                 logits = all_logits[torch.from_numpy(acting), torch.arange(self.n)]
         filmed = np.flatnonzero(active & (self.episode < self.video_episodes)) if self.video_episodes else ()
         for k in filmed:  # what the acting column sees
-            acting_column = column % model.num_columns if self.selector is None else int(self.acting[k])
+            acting_column = (column % model.num_columns if self.selector is None
+                             else model.acting_columns[int(self.acting[k])])
             self.frames[k].append(videos.annotate(videos.render_observation(self.obs[k]), acting_column + 1,
                                                   float(self.start_score[k] + self.ret[k])))
         for k in np.flatnonzero(active & (self.u_next >= UNIFORM_BLOCK)):
@@ -502,7 +503,7 @@ def run_episodes(envs, model: PNN, column: int, episodes: list[int], start_state
     envs = envs if isinstance(envs, (list, tuple)) else [envs]
     # make_selector(num_slots): a column selector per group (whole-game play), None: `column` acts throughout
     groups = [EnvGroup(e, seed, record_trajectories, make_selector(e.num_envs) if make_selector else None,
-                       model.num_columns, frame_skip, video_episodes, video_dir) for e in envs]
+                       len(model.acting_columns), frame_skip, video_episodes, video_dir) for e in envs]
     queue = list(episodes)[::-1]  # pop() gives the next episode in increasing order
     results: list[EpisodeResult] = []
     stats = LoopStats()
@@ -510,7 +511,7 @@ def run_episodes(envs, model: PNN, column: int, episodes: list[int], start_state
     t0 = time.perf_counter()
     pool = ThreadPoolExecutor(max_workers=len(groups), thread_name_prefix="env-step") if len(groups) > 1 else None
     pending: dict = {}  # future -> group
-    column_totals = np.zeros(model.num_columns, np.int64) if make_selector is not None else None
+    column_totals = np.zeros(len(model.acting_columns), np.int64) if make_selector is not None else None
 
     def submit(g: EnvGroup) -> None:
         g.choose(model, column, device, epsilon, sample)
@@ -683,7 +684,9 @@ def prepare(args: Args) -> Setup:
     trained_on = trained_buffer_sha256(ckpt, column, num_columns)
     make_selector, selection = None, {"column_policy": args.policy}
     if args.policy != "column":  # whole games from the real start; the selector picks the acting column
-        make_selector, selection = whole_game_selector(args, ckpt_path, ckpt, num_columns)
+        # a column that only feeds laterals (random_column_pnn's agent) has no context: the others are switched
+        acting = len(arch.get("acting_columns") or range(num_columns))
+        make_selector, selection = whole_game_selector(args, ckpt_path, ckpt, acting)
         trained_on = None
     elif (column >= 2 and args.memento_buffer is None and not args.from_reset
           and not (column == num_columns and (ckpt.get("lineage") or {}).get("mode") == "pnn_normal")):
@@ -780,7 +783,7 @@ def trained_buffer_sha256(ckpt: dict, column: int, num_columns: int) -> str | No
     newest memento_pnn stage added the last column, the one before it the column before, and so on. None if the
     lineage names no buffer for that column (column 1, or a checkpoint without lineage)."""
     newest = ckpt.get("lineage") or {}
-    if column == num_columns and newest.get("mode") in ("memento", "memento_pnn"):
+    if column == num_columns and newest.get("mode") in ("memento", "memento_pnn", "random_column_pnn"):
         return newest.get("memento_buffer_sha256")  # the last column's latest training stage
     added = column_selector.lineage_buffers(ckpt)  # oldest first: the buffers of columns K - len + 1, ..., K
     index = len(added) - 1 - (num_columns - column)

@@ -18,6 +18,11 @@ every path in their command lines, checkpoints and buffers is relative to that f
                                           capacity/plasticity control)                        (--baselines)
                 ck_fresh_memento_s<seed>  --memento-buffer buffers/c<k-1>_buffer.npz, no checkpoint (a fresh
                                           network on the same states: what the laterals buy)  (--baselines)
+                ck_fresh_memento_wide_s<seed>  ... --capacity-of-column k (the same network with its last hidden
+                                          layer widened to Memento-PNN's trainable weights: width) (--baselines)
+                c2_random_column_pnn_s<seed>  Memento-PNN's command + --untrained-earlier-columns (its new column
+                                          reads C's column reset to its initialisation: what the features
+                                          transfer; k = 2 only)                                (--baselines)
                 ck_eval                   the chosen ck_memento_pnn seed's latest.pt, episodes started from
                                           buffers/c<k-1>_buffer.npz (Sec. 4.2.2) -> buffers/ck_buffer.npz
       (k >= 3)                            Memento-PNN starts from c<k-1>'s chosen latest.pt; each control goes on
@@ -29,7 +34,9 @@ every path in their command lines, checkpoints and buffers is relative to that f
                                           base_checkpoint (C), base_final, memento, pnn_normal (its new column),
                                           memento_score (stack_memento_score_s<seed>: C's column, then the Memento
                                           agent's, by the score selector), fresh_memento_score (the same with the
-                                          fresh network), memento_pnn_score, memento_pnn_learned (probe_s<seed>:
+                                          fresh network), fresh_memento_wide_score (the wide one),
+                                          random_column_pnn_score (C's column, then the new column reading the
+                                          untrained one), memento_pnn_score, memento_pnn_learned (probe_s<seed>:
                                           column_selector.py) -> whole_games/<agent>_s<seed>.npz, collected into
                                           whole_games.json
                 wg_c<k>_<agent>_s<seed>   (k >= 3) the same agents of context k but the learned selector (and C):
@@ -70,6 +77,7 @@ import time
 from pathlib import Path
 
 import pipeline_summary
+import preregistration
 from pipeline_commands import StageCommands
 from pipeline_jobs import JobRunner
 from pipeline_plan import (FORMAT_VERSION, TRAINER, Args, NoPlateauError, PipelineError, Stage, check_stage_flags,
@@ -87,6 +95,18 @@ def stage_settings(argv: list[str]) -> list[str]:
     return [Path(argv[1]).name, *kept]
 
 
+def check_preregistration(args: Args) -> None:
+    """A pipeline run with --preregistration: the file is valid, its design flags are these and every base seed is
+    one it plans (no stage command changes: the field only goes into pipeline.json)."""
+    prereg = preregistration.load(args.preregistration)
+    problems = preregistration.design_disagreements(prereg, args)
+    problems += [f"base seed {s} is not in the planned order 'seeds.base_seeds'" for s in args.base_seeds
+                 if s not in prereg.base_seeds]
+    if problems:
+        raise PipelineError(f"--preregistration {args.preregistration}: the flags disagree with it: "
+                            f"{'; '.join(problems)}")
+
+
 class Pipeline:
     def __init__(self, args: Args, out: Path, record: dict | None, dry_run: bool):
         self.args, self.out, self.dry_run = args, out, dry_run
@@ -98,6 +118,9 @@ class Pipeline:
         self.record = record or {"format_version": FORMAT_VERSION, "created_at": now(), "stages": {},
                                  "selections": {}}
         self.record["args"] = dataclasses.asdict(args)
+        if args.preregistration:  # a replicate of a pre-registered sweep: the file's sha256 beside its results
+            check_preregistration(args)
+            preregistration.record_in(self.record, args.preregistration)
         # the group is chosen once and kept: a copied or renamed folder resumes into the same wandb group
         self.record.setdefault("wandb_group", out.name if self.wandb_flags else None)
         self.code = code_record()
@@ -389,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.env_ids or args.replicates:  # several games, or bases as replicates: one pipeline each
             import sweep
 
-            return sweep.run_sweep(args) if args.env_ids else sweep.run_replicates(args)
+            return sweep.run_sweep(args) if args.env_ids else sweep.run_replicates(args, argv)
         check_stage_flags(args)
         out = Path(args.out or default_out(args.env_id))
         pipeline = Pipeline(args, out, load_record(out, args.env_id), args.dry_run)

@@ -9,7 +9,8 @@ from __future__ import annotations
 import json
 import shlex
 
-from pipeline_plan import (EVALUATOR, PNN_TOOL, PROBE, SELECTOR, STACKED_AGENTS, TRAIN_OUTPUTS, TRAINER, NoPlateauError,
+from pipeline_plan import (EVALUATOR, FRESH_AGENTS, PNN_TOOL, PROBE, SELECTOR, STACKED_AGENTS, TRAIN_OUTPUTS, TRAINER,
+                           NoPlateauError,
                            PipelineError, Stage, buffer_path, chain_stages, given_flags, read_train_state, select_name,
                            selection_path, sha256, stacked_checkpoint, train_name, whole_game_output)
 
@@ -119,15 +120,19 @@ class StageCommands:
         cmd = [self.p.python, str(TRAINER), "--env-id", a.env_id, "--seed", str(stage.seed), "--run-name", stage.name]
         if stage.agent == "base":
             cmd += ["--total-timesteps", str(a.base_timesteps), "--stop-on-plateau"]
-        elif stage.agent == "fresh_memento":  # a fresh network on the same Memento env: no checkpoint, no laterals
+        elif stage.agent in FRESH_AGENTS:  # a fresh network on the same Memento env: no checkpoint, no laterals
             cmd += ["--memento-buffer", buffer_path(stage.context - 1), "--total-timesteps", self.context_budget()]
+            if stage.agent == "fresh_memento_wide":  # as many trainable weights as Memento-PNN's column k
+                cmd += ["--capacity-of-column", str(stage.context)]
         else:
             # context 2: every agent starts from C; later, Memento-PNN from its chain, each control from its own run
             start = (self.checkpoint_of(stage.context - 1) if stage.context == 2 or stage.agent == "memento_pnn"
                      else f"runs/{train_name(stage.context - 1, stage.agent, stage.seed)}/latest.pt")
             cmd += ["--init-checkpoint", start, "--total-timesteps", self.context_budget()]
-            if stage.agent in ("memento_pnn", "memento"):
+            if stage.agent in ("memento_pnn", "memento", "random_column_pnn"):
                 cmd += ["--memento-buffer", buffer_path(stage.context - 1)]
+            if stage.agent == "random_column_pnn":  # Memento-PNN exactly, over the base column at its initialisation
+                cmd += ["--untrained-earlier-columns"]
             if stage.agent == "memento" and stage.context >= 3:  # Memento-PNN's states, not its own plateaus
                 cmd += ["--allow-foreign-buffer"]
             if stage.agent == "memento":

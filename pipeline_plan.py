@@ -37,12 +37,17 @@ CODE_FILES = ("pipeline.py", "ppo_pnn_memento.py", "evaluate_memento_buffer.py",
               "column_selector.py", "memento_env.py", "atari_env.py", "minatar_env.py", "gym_env.py", "ranks.py",
               "pnn.py", "stats.py", "report.py", "stage_jobs.py", "sweep.py", "plateau.py", "run_bookkeeping.py",
               "replicates.py", "pipeline_plan.py", "pipeline_commands.py", "pipeline_jobs.py", "pipeline_summary.py",
-              "game_backends.py", "buffer_summary.py", "whole_games_report.py")
+              "game_backends.py", "buffer_summary.py", "whole_games_report.py", "preregistration.py")
 # the agents of the whole-game test, in table order (report.py's names)
 WHOLE_GAME_AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "memento_pnn_score",
-                     "memento_pnn_learned", "fresh_memento_score")
-# the whole-game agents that are a score-switched stack of the base checkpoint's column and a single-column model
-STACKED_AGENTS = {"memento_score": "memento", "fresh_memento_score": "fresh_memento"}
+                     "memento_pnn_learned", "fresh_memento_score", "fresh_memento_wide_score", "random_column_pnn_score")
+# the whole-game agents that are a score-switched stack of the base checkpoint's column and a control's model
+STACKED_AGENTS = {"memento_score": "memento", "fresh_memento_score": "fresh_memento",
+                  "fresh_memento_wide_score": "fresh_memento_wide", "random_column_pnn_score": "random_column_pnn"}
+# the trained controls of --baselines, beside Memento-PNN, in every context k >= 2 (random_column_pnn: k = 2 only)
+BASELINE_AGENTS = ("memento", "base_final", "pnn_normal", "fresh_memento", "fresh_memento_wide", "random_column_pnn")
+FRESH_AGENTS = ("fresh_memento", "fresh_memento_wide")  # a new network on the Memento env: no checkpoint to start from
+ONLY_IN_CONTEXT_2 = ("random_column_pnn",)  # its untrained column stands in for the base: no chain to continue
 # the files of a finished stage whose sha256 pipeline.json records (the next stages read them)
 TRAIN_OUTPUTS = ("best.pt", "latest.pt", "metrics.jsonl", "args.json")
 
@@ -58,10 +63,13 @@ class Args:
     seeds: tuple[int, ...] = (1,)
     """seeds of the compared agents of each context k >= 2 (Memento-PNN, and with --baselines the others)"""
     baselines: bool = False
-    """also train the controls in every context k >= 2, from the same checkpoint as the Memento-PNN column: the
-    continued base ("base final"), the single-column Memento agent (Table 4.4), a new column on the normal game
-    (pnn_normal: the capacity/plasticity control) and a fresh network without laterals on the same Memento env
-    (fresh_memento: what the laterals buy)"""
+    """also train the controls in every context k >= 2, with Memento-PNN's budget, seed and buffer: the continued
+    base ("base final"), the single-column Memento agent (Table 4.4), a new column on the normal game (pnn_normal),
+    a fresh network without laterals on the same Memento env (fresh_memento), the same widened to Memento-PNN's
+    trainable weights (fresh_memento_wide: width), and Memento-PNN over an untrained column (random_column_pnn, k = 2
+    only: what the base's learned features transfer)"""
+    controls: tuple[str, ...] = BASELINE_AGENTS
+    """with --baselines: the controls to train (and play in whole games), a subset of the six; every one by default"""
     base_timesteps: int = 200_000_000
     """agent-step budget of each base run; it stops earlier at its plateau (--stop-on-plateau)"""
     context_timesteps: int = 100_000_000
@@ -130,6 +138,11 @@ class Args:
     games_at_once: int = 0
     """with --env-ids (--replicates): the games' (replicates') pipelines that run at the same time (0: one with
     --launcher local, whose stages share this machine; all of them with a submitit launcher)"""
+    preregistration: str | None = None
+    """with --replicates: the pre-registration file (preregistration.py: the game, the base seeds in order and the
+    stopping rule, the budget multiple, the primary contrasts, the test, alpha, the exclusion rule); the sweep refuses
+    to start when its flags disagree with it, takes the base seeds and the stopping rule from it, and records its
+    sha256 in every base's pipeline.json"""
 
 
 @dataclass(frozen=True)
@@ -202,7 +215,7 @@ def parent_runs(context: int, agent: str, seed: int, args: Args) -> tuple[str, .
         return tuple(select_name(s) for s in args.base_seeds)
     if agent == "memento_pnn":
         return chain_stages(args, context - 1)
-    return () if agent == "fresh_memento" else (train_name(context - 1, agent, seed),)
+    return () if agent in FRESH_AGENTS else (train_name(context - 1, agent, seed),)
 
 
 def plan_stages(args: Args) -> list[Stage]:
@@ -210,10 +223,9 @@ def plan_stages(args: Args) -> list[Stage]:
     stages += [Stage(select_name(s), "select", 1, "base", s, (train_name(1, "base", s),)) for s in args.base_seeds]
     selects = tuple(select_name(s) for s in args.base_seeds)
     stages.append(Stage("c1_eval", "eval", 1, "eval", None, selects))
-    agents = (("memento_pnn", "memento", "base_final", "pnn_normal", "fresh_memento") if args.baselines
-              else ("memento_pnn",))
+    agents = ("memento_pnn", *args.controls) if args.baselines else ("memento_pnn",)
     for k in range(2, args.contexts + 1):
-        for agent in agents:
+        for agent in (a for a in agents if k == 2 or a not in ONLY_IN_CONTEXT_2):
             for s in args.seeds:
                 # base final and pnn_normal need no buffer: they may start as soon as their checkpoint is there
                 buffer = () if agent in ("base_final", "pnn_normal") else (f"c{k - 1}_eval",)
@@ -235,10 +247,12 @@ def whole_game_stages_of(args: Args, k: int, selects: tuple[str, ...]) -> list[S
     for s in args.seeds:
         pnn = train_name(k, "memento_pnn", s)
         if args.baselines:
-            for agent in ("base_final", "memento", "pnn_normal"):
+            for agent in (a for a in ("base_final", "memento", "pnn_normal") if a in args.controls):
                 stages.append(Stage(whole_game_name(agent, s, k), "whole_game", k, agent, s,
                                     (train_name(k, agent, s),)))
             for agent, top in STACKED_AGENTS.items():
+                if (k > 2 and top in ONLY_IN_CONTEXT_2) or top not in args.controls:
+                    continue
                 stack = f"stack_{context_prefix(k)}{agent}_s{s}"
                 tops = tuple(train_name(j, top, s) for j in range(2, k + 1))
                 stages.append(Stage(stack, "stack", k, agent, s, (*selects, *tops)))
@@ -289,6 +303,10 @@ def seeds_in_use(args: Args) -> dict[str, int]:
 def check_args(args: Args) -> None:
     if not args.env_id:
         raise PipelineError("--env-id is empty, expected a game id such as BreakoutNoFrameskip-v4")
+    unknown = [c for c in args.controls if c not in BASELINE_AGENTS]
+    if unknown or not args.controls or len(set(args.controls)) != len(args.controls):
+        raise PipelineError(f"--controls {' '.join(args.controls)}: expected distinct names among "
+                            f"{', '.join(BASELINE_AGENTS)}")
     if args.contexts < 1:
         raise PipelineError(f"--contexts {args.contexts}: expected >= 1")
     for flag, seeds in (("--base-seeds", args.base_seeds), ("--seeds", args.seeds)):

@@ -113,7 +113,7 @@ def print_headline(p) -> None:
     print("\nheadline (whole games from the real start, mean [95% CI], every seed on the same games):", flush=True)
     for name, a in agents.items():
         low, high = a["mean"]["ci95"]
-        print(f"  {name:22s} {a['mean']['value']:7.2f} [{low:.2f}, {high:.2f}]  ({a['n_seeds']} seed(s) x "
+        print(f"  {name:24s} {a['mean']['value']:7.2f} [{low:.2f}, {high:.2f}]  ({a['n_seeds']} seed(s) x "
               f"{a['n_games'] // max(a['n_seeds'], 1)} games)", flush=True)
     for d in (source.get("paired_differences") or {}).values():
         if d is not None:

@@ -52,13 +52,14 @@ def _init_layer(layer: nn.Module, std: float) -> nn.Module:
 class PNNBlock(nn.Module):
     """One layer of one column: its own layer W and, for columns > 1, the adapter V (per earlier column), alpha, A."""
 
-    def __init__(self, make_layer, make_lateral, num_earlier: int, relu: bool, alpha_init: float, std: float,
+    def __init__(self, make_layer, make_laterals: list, relu: bool, alpha_init: float, std: float,
                  pad: tuple[int, int, int, int] = (0, 0, 0, 0)):
         super().__init__()
         self.pad = tuple(pad)  # ZeroPad2d (left, right, top, bottom) in front of W and A (Appendix A)
         self.relu = relu
+        num_earlier = len(make_laterals)  # one V per earlier column, from its width to this column's
         self.W = _init_layer(make_layer(), std)
-        self.V = nn.ModuleList(_init_layer(make_lateral(), 1.0 if not relu else math.sqrt(2)) for _ in range(num_earlier))
+        self.V = nn.ModuleList(_init_layer(make_V(), 1.0 if not relu else math.sqrt(2)) for make_V in make_laterals)
         # one learnable importance scalar per earlier column (Table 4.1: initialised to 0.01)
         self.alpha = nn.Parameter(torch.full((num_earlier,), float(alpha_init))) if num_earlier else None
         self.A = _init_layer(make_layer(), std) if num_earlier else None
@@ -111,43 +112,55 @@ class PNNBlock(nn.Module):
         return self.phi(self.layer(self.W.weight, self.W.bias, h_own) + self.layer(self.A.weight, self.A.bias, lateral))
 
 
-class Column(nn.Module):
-    """One complete sub-network: hidden blocks, then a policy head and a value head on the same features."""
+def layer_inputs(arch: dict, layers: list) -> list[int]:
+    """The input width (channels, or features) of each hidden layer of a column with `layers`, then of its heads."""
+    if arch["kind"] == "conv":
+        return [arch["obs_shape"][0], *(filters for filters, _, _, _ in layers)]
+    return [arch["obs_shape"][0], *layers]
 
-    def __init__(self, arch: dict, index: int):
+
+def default_layers(arch: dict) -> list:
+    """A column's layers as the architecture gives them: conv_layers (Table 4.2 / MinAtar's), or mlp_hidden."""
+    return [list(x) for x in arch["conv_layers"]] if arch["kind"] == "conv" else list(arch["mlp_hidden"])
+
+
+class Column(nn.Module):
+    """One complete sub-network: hidden blocks, then a policy head and a value head on the same features. `layers`
+    is this column's (default: the architecture's), `earlier_layers` the earlier columns' its adapters read."""
+
+    def __init__(self, arch: dict, index: int, layers: list | None = None, earlier_layers: list | None = None):
         super().__init__()
-        num_earlier, alpha_init, num_actions = index, arch["alpha_init"], arch["num_actions"]
+        alpha_init, num_actions = arch["alpha_init"], arch["num_actions"]
+        layers = default_layers(arch) if layers is None else layers
+        earlier_layers = [default_layers(arch)] * index if earlier_layers is None else earlier_layers
+        widths = layer_inputs(arch, layers)
+        earlier = [layer_inputs(arch, e) for e in earlier_layers]
         blocks = []
-        if arch["kind"] == "conv":
-            in_channels = arch["obs_shape"][0]
-            for layer, (filters, kernel, stride, pad) in enumerate(arch["conv_layers"]):
-                def conv(i=in_channels, f=filters, k=kernel, s=stride):
+        for layer, spec in enumerate(layers):
+            i = widths[layer]
+            if arch["kind"] == "conv":
+                filters, kernel, stride, pad = spec
+                def make_layer(i=i, f=filters, k=kernel, s=stride):
                     return nn.Conv2d(i, f, k, s)
-                def conv1x1(i=in_channels):  # V keeps the channel count (Appendix A.2: Conv2d-19, 272 params)
-                    return nn.Conv2d(i, i, 1)
-                blocks.append(PNNBlock(conv, conv1x1, num_earlier if layer > 0 else 0, True, alpha_init,
-                                       math.sqrt(2), tuple(pad)))
-                in_channels = filters
-            features = in_channels
-        else:
-            features = arch["obs_shape"][0]
-            for layer, width in enumerate(arch["mlp_hidden"]):
-                def linear(i=features, o=width):
+                # V: a 1x1 conv from the earlier column's channels to this one's (Appendix A.2: Conv2d-19, 272 params)
+                laterals = [lambda e=e[layer], i=i: nn.Conv2d(e, i, 1) for e in earlier] if layer > 0 else []
+            else:
+                pad = (0, 0, 0, 0)
+                def make_layer(i=i, o=spec):
                     return nn.Linear(i, o)
-                def lateral(i=features):
-                    return nn.Linear(i, i)
-                blocks.append(PNNBlock(linear, lateral, num_earlier if layer > 0 else 0, True, alpha_init,
-                                       math.sqrt(2)))
-                features = width
+                laterals = [lambda e=e[layer], i=i: nn.Linear(e, i) for e in earlier] if layer > 0 else []
+            blocks.append(PNNBlock(make_layer, laterals, True, alpha_init, math.sqrt(2), tuple(pad)))
         self.blocks = nn.ModuleList(blocks)
         self.kind = arch["kind"]
+        features = widths[-1]
 
         def head(out: int):
             return lambda: nn.Linear(features, out)
-        lateral_fc = lambda: nn.Linear(features, features)  # noqa: E731  (Appendix A.2: Linear-52, 65,792 params)
+        # the heads' V reads each earlier column's features (Appendix A.2: Linear-52, 65,792 params)
+        lateral_fc = [lambda e=e[-1]: nn.Linear(e, features) for e in earlier]
         # CleanRL: policy head std 0.01 (near-uniform initial policy), value head std 1.0
-        self.policy_head = PNNBlock(head(num_actions), lateral_fc, num_earlier, False, alpha_init, 0.01)
-        self.value_head = PNNBlock(head(1), lateral_fc, num_earlier, False, alpha_init, 1.0)
+        self.policy_head = PNNBlock(head(num_actions), lateral_fc, False, alpha_init, 0.01)
+        self.value_head = PNNBlock(head(1), lateral_fc, False, alpha_init, 1.0)
 
     def features(self, x: torch.Tensor, laterals: list[torch.Tensor] | None,
                  input_scale: float = 1.0) -> list[torch.Tensor]:
@@ -192,6 +205,9 @@ class PNN(nn.Module):
             "input_scale": 1.0 if minatar else 1.0 / 255.0,
         }
         self.column_alpha_inits: list[float] = []  # the alpha each column's adapters started from (Sec. 3.1 sweep)
+        self.column_layers: list[list] = []  # each column's layers (a capacity-matched column is wider)
+        # the columns that act, in context order (0-based); the others only feed laterals (random_column_pnn's agent)
+        self.acting: list[int] | None = None
         self.columns = nn.ModuleList()
         for _ in range(num_columns):
             self.add_column(seed)
@@ -209,24 +225,50 @@ class PNN(nn.Module):
     def obs_shape(self) -> tuple[int, ...]:
         return tuple(self.arch["obs_shape"])
 
-    def architecture(self) -> dict:
-        return {**self.arch, "num_columns": self.num_columns, "column_alpha_inits": list(self.column_alpha_inits)}
+    @property
+    def acting_columns(self) -> list[int]:
+        """The columns that act (0-based, in context order): all of them unless some only feed laterals."""
+        return list(range(self.num_columns)) if self.acting is None else list(self.acting)
 
-    def add_column(self, seed: int | None = None, alpha_init: float | None = None) -> None:
+    def architecture(self) -> dict:
+        arch = {**self.arch, "num_columns": self.num_columns, "column_alpha_inits": list(self.column_alpha_inits)}
+        if any(layers != default_layers(self.arch) for layers in self.column_layers):  # only when they differ
+            arch["column_layers"] = [list(layers) for layers in self.column_layers]
+        if self.acting is not None:
+            arch["acting_columns"] = [c + 1 for c in self.acting]
+        return arch
+
+    def add_column(self, seed: int | None = None, alpha_init: float | None = None, layers: list | None = None) -> None:
         """Append a freshly initialised column with adapters from all earlier ones, and freeze the earlier ones.
-        `alpha_init` starts the new column's adapter scalars (default: the model's alpha_init, Table 4.1)."""
+        `alpha_init` starts the new column's adapter scalars (default: the model's alpha_init, Table 4.1); `layers`
+        its layers (default: the architecture's, e.g. capacity_matched_layers for a wider fresh column)."""
         for column in self.columns:
             column.requires_grad_(False)
             column.eval()
         index = len(self.columns)
         alpha = float(self.arch["alpha_init"] if alpha_init is None else alpha_init)
+        layers = default_layers(self.arch) if layers is None else [list(x) if isinstance(x, (list, tuple)) else int(x)
+                                                                    for x in layers]
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
                 torch.manual_seed(seed + 1000 * index)  # reproducible from the seed, distinct per column
-            column = Column({**self.arch, "alpha_init": alpha}, index)
+            column = Column({**self.arch, "alpha_init": alpha}, index, layers, self.column_layers)
         device = next(self.columns[0].parameters()).device if index else torch.device("cpu")
         self.columns.append(column.to(device))
         self.column_alpha_inits.append(alpha)
+        self.column_layers.append(layers)
+
+    def reinitialise_columns(self, seed: int) -> None:
+        """Replace every column's weights by the initialisation add_column(seed) gives it, as if never trained: the
+        frozen columns of the control random_column_pnn (with the base's seed: the base column at step 0)."""
+        for index, column in enumerate(self.columns):
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed + 1000 * index)  # add_column's stream for this column
+                fresh = Column({**self.arch, "alpha_init": self.column_alpha_inits[index]}, index,
+                               self.column_layers[index], self.column_layers[:index])
+            with torch.no_grad():
+                for mine, new in zip(column.parameters(), fresh.parameters()):
+                    mine.copy_(new)
 
     def train(self, mode: bool = True) -> "PNN":
         super().train(mode)
@@ -295,13 +337,15 @@ class PNN(nn.Module):
         x, input_scale = self._preprocess(obs)
         hiddens: list[list[torch.Tensor]] = []
         logits, values = [], []
+        acting = self.acting_columns
         for c, column in enumerate(self.columns):
             laterals = self._laterals(hiddens)
             hiddens.append(column.features(x, laterals, input_scale))
-            lg, v = column.heads(hiddens[-1][-1], laterals[-1] if laterals else None)
-            logits.append(lg)
-            values.append(v)
-        return torch.stack(logits), torch.stack(values), [h[-1] for h in hiddens]
+            if c in acting:  # a column that only feeds laterals has no context of its own
+                lg, v = column.heads(hiddens[-1][-1], laterals[-1] if laterals else None)
+                logits.append(lg)
+                values.append(v)
+        return torch.stack(logits), torch.stack(values), [hiddens[c][-1] for c in acting]
 
     # ----- checkpoints -----------------------------------------------------------------------------------------
     @classmethod
@@ -318,8 +362,11 @@ class PNN(nn.Module):
         model = cls(arch["obs_shape"], arch["num_actions"], 0, arch["alpha_init"], tuple(arch["mlp_hidden"]))
         model.arch["conv_layers"] = arch["conv_layers"]  # as trained, whatever this version's default
         model.arch["input_scale"] = float(arch.get("input_scale", 1.0 / 255.0))
-        for alpha in arch.get("column_alpha_inits") or [arch["alpha_init"]] * arch["num_columns"]:
-            model.add_column(alpha_init=alpha)
+        alphas = arch.get("column_alpha_inits") or [arch["alpha_init"]] * arch["num_columns"]
+        for alpha, layers in zip(alphas, arch.get("column_layers") or [None] * len(alphas)):
+            model.add_column(alpha_init=alpha, layers=layers)
+        if arch.get("acting_columns"):
+            model.acting = [int(c) - 1 for c in arch["acting_columns"]]
         try:
             model.load_state_dict(ckpt["model"]["state_dict"])
         except RuntimeError as e:
@@ -364,7 +411,7 @@ def stack_columns(base: PNN, *tops: PNN) -> PNN:
     until the first score boundary, then each context's single-column agent, played by Memento-PNN's column selector."""
     stacked = PNN(base.obs_shape, base.num_actions, 0, base.arch["alpha_init"], tuple(base.arch["mlp_hidden"]))
     stacked.arch.update(conv_layers=base.arch["conv_layers"], input_scale=base.arch["input_scale"])
-    stacked.add_column(alpha_init=base.column_alpha_inits[0])
+    stacked.add_column(alpha_init=base.column_alpha_inits[0], layers=base.column_layers[0])
     stacked.columns[0].load_state_dict(base.columns[0].state_dict())
     for top in tops:
         if (base.arch["kind"] != top.arch["kind"] or base.obs_shape != top.obs_shape
@@ -374,17 +421,44 @@ def stack_columns(base: PNN, *tops: PNN) -> PNN:
         if top.num_columns != 1:  # a later column reads its earlier ones: alone it is another function
             raise CheckpointError(f"stack: column {top.num_columns} of the top model has lateral adapters, expected a "
                                   f"single-column model (the Memento agent)")
-        stacked.add_column(alpha_init=0.0)
-        source, column = top.columns[0], stacked.columns[-1]
-        with torch.no_grad():
-            for block, own in zip([*column.blocks, column.policy_head, column.value_head],
-                                  [*source.blocks, source.policy_head, source.value_head]):
-                block.W.load_state_dict(own.W.state_dict())
-                for part in [*block.V, *([block.A] if block.A is not None else [])]:
-                    for param in part.parameters():
-                        param.zero_()
-                if block.alpha is not None:
-                    block.alpha.zero_()
+        stacked.add_column(alpha_init=0.0, layers=top.column_layers[0])  # a capacity-matched column keeps its width
+        _copy_column(top.columns[0], stacked.columns[-1], adapters_from=[])
+    return stacked
+
+
+def _copy_column(source: Column, target: Column, adapters_from: list[int]) -> None:
+    """target computes what source computes: W (and source's adapters, read from the target model's earlier columns
+    adapters_from[t] for source's earlier column t) copied, every other adapter zero (V, alpha and A)."""
+    with torch.no_grad():
+        for block, own in zip([*target.blocks, target.policy_head, target.value_head],
+                              [*source.blocks, source.policy_head, source.value_head]):
+            block.W.load_state_dict(own.W.state_dict())
+            if block.A is None:
+                continue
+            for part in [*block.V, block.A]:
+                for param in part.parameters():
+                    param.zero_()
+            block.alpha.zero_()
+            if own.A is not None and block.V:  # the first layer has no adapter in any column
+                block.A.load_state_dict(own.A.state_dict())
+                for t, into in enumerate(adapters_from):
+                    block.V[into].load_state_dict(own.V[t].state_dict())
+                    block.alpha[into] = own.alpha[t]
+
+
+def stack_over_untrained(base: PNN, top: PNN) -> PNN:
+    """The whole-game agent of random_column_pnn: column 1 = `base`'s first column (it acts until the switch),
+    column 2 = top's untrained column 1 (it only feeds laterals), column 3 = top's trained column 2 reading column 2
+    through its own adapters (those from column 1 zero); columns 1 and 3 act, by Memento-PNN's score switch."""
+    if top.num_columns != 2:
+        raise CheckpointError(f"stack: the random_column_pnn model has {top.num_columns} columns, expected 2 (an "
+                              f"untrained column and the new column reading it)")
+    stacked = stack_columns(base)
+    stacked.add_column(alpha_init=0.0, layers=top.column_layers[0])
+    _copy_column(top.columns[0], stacked.columns[1], adapters_from=[])
+    stacked.add_column(alpha_init=0.0, layers=top.column_layers[1])
+    _copy_column(top.columns[1], stacked.columns[2], adapters_from=[1])
+    stacked.acting = [0, 2]
     return stacked
 
 
@@ -410,12 +484,17 @@ def stack_checkpoints(base_path: str | Path, top_paths: str | Path | list, outpu
             raise CheckpointError(f"{top_path}: field 'lineage.memento_buffer_sha256' is missing, expected a model "
                                   f"trained on a Memento buffer (its states define its column's context)")
         tops.append(PNN.from_checkpoint(top_ckpt))
-        lineage = {"mode": "stacked", "adapters": "zero", "parent_checkpoint": str(base_path),
+        over_untrained = top_lineage.get("mode") == "random_column_pnn"
+        if over_untrained and len(top_paths) != 1:
+            raise CheckpointError(f"{top_path}: a random_column_pnn model stacks alone on its base, expected one top")
+        lineage = {"mode": "stacked", "adapters": "zero" if not over_untrained else "zero, except the top column's "
+                   "from its untrained column", "parent_checkpoint": str(base_path),
                    "parent_checkpoint_sha256": sha256(base_path), "top_checkpoint": str(top_path),
                    "top_checkpoint_sha256": sha256(top_path), "memento_buffer": top_lineage.get("memento_buffer"),
                    "memento_buffer_sha256": top_lineage.get("memento_buffer_sha256"),
                    "parent_lineage": lineage, "top_lineage": top_lineage}
-    model = stack_columns(PNN.from_checkpoint(base_ckpt), *tops)
+    base = PNN.from_checkpoint(base_ckpt)
+    model = stack_over_untrained(base, tops[0]) if over_untrained else stack_columns(base, *tops)
     save_checkpoint(output, model, env=base_ckpt["env"], column=model.num_columns, mode="stacked", lineage=lineage)
     return lineage
 
@@ -426,6 +505,41 @@ class ParameterCounts:
     total: int  # conv/linear weights and biases of all columns (Table 4.3 "Network Capacity")
     trainable: int  # the same, of the trainable column only (Table 4.3 "Trainable Parameters")
     alpha: int  # adapter importance scalars, reported separately
+
+
+def column_parameter_count(arch: dict, layers: list, earlier_layers: list = ()) -> int:
+    """Weights and biases of one column with `layers` reading columns with `earlier_layers`: its W, and for a later
+    column its adapters V and A (alphas not counted), as count_parameters counts them, without building it."""
+    widths, earlier = layer_inputs(arch, layers), [layer_inputs(arch, e) for e in earlier_layers]
+    outputs = [(spec[0], spec[1] ** 2) if arch["kind"] == "conv" else (spec, 1) for spec in layers]
+    count = 0
+    for layer, (out, kernel_area) in enumerate(outputs):
+        w = widths[layer] * out * kernel_area + out
+        count += w + ((w + sum(e[layer] * widths[layer] + widths[layer] for e in earlier)) if layer and earlier else 0)
+    for out in (arch["num_actions"], 1):  # policy and value heads: W, then A and a V per earlier column
+        w = widths[-1] * out + out
+        count += w + ((w + sum(e[-1] * widths[-1] + widths[-1] for e in earlier)) if earlier else 0)
+    return count
+
+
+def capacity_matched_layers(arch: dict, column: int) -> list:
+    """One fresh column's layers with the last hidden layer widened (MinAtar's fc 128, Table 4.2's conv3 256, an MLP's
+    last layer) so that it trains as many weights as column `column` (1-based, >= 2) of a PNN with its adapters:
+    the capacity-matched control fresh_memento_wide. The count is affine in that width, so it is solved exactly."""
+    if column < 2:
+        raise ValueError(f"capacity_matched_layers: column {column}, expected >= 2 (a column with adapters)")
+    default = default_layers(arch)
+    target = column_parameter_count(arch, default, [default] * (column - 1))
+
+    def widened(width: int) -> list:
+        layers = [list(x) if isinstance(x, list) else x for x in default]
+        if arch["kind"] == "conv":
+            layers[-1][0] = width
+        else:
+            layers[-1] = width
+        return layers
+    at_0, at_1 = column_parameter_count(arch, widened(0)), column_parameter_count(arch, widened(1))
+    return widened(max(1, round((target - at_0) / (at_1 - at_0))))
 
 
 def count_parameters(model: PNN) -> ParameterCounts:

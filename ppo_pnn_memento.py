@@ -1,12 +1,16 @@
 """PPO trainer for the base, Memento and Memento-PNN agents (thesis Sec. 3.3, 4.1.4), in the style of CleanRL.
 
-One script, six modes, chosen by flags:
+One script, eight modes, chosen by flags:
     base agent      python ppo_pnn_memento.py --env-id BreakoutNoFrameskip-v4
     fresh Memento   python ppo_pnn_memento.py --memento-buffer b1.npz      (a new network, no laterals: the control)
+    fresh wide      python ppo_pnn_memento.py --memento-buffer b1.npz --capacity-of-column 2
+                                           (the same, as many trainable weights as Memento-PNN's column: width)
     continued base  python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt
     Memento-PNN     python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --memento-buffer b1.npz
     Memento agent   python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --memento-buffer b1.npz --no-add-column
     PNN on normal   python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --add-column
+    PNN, untrained  python ppo_pnn_memento.py --init-checkpoint runs/c1/best.pt --memento-buffer b1.npz \
+                        --untrained-earlier-columns   (Memento-PNN reading a never-trained column: what transfers)
 
 The continued base and the Memento agent continue the checkpoint's Adam state and KL coefficient
 (--reset-optimizer restarts them); a new column starts a fresh Adam over its own parameters.
@@ -44,7 +48,7 @@ import cli
 from game_backends import make_vector_env
 from memento_env import atomic_write, check_same_game, is_atari_id
 from plateau import check_boundaries, plateau_check, plateau_reached
-from pnn import PNN
+from pnn import PNN, capacity_matched_layers
 from ranks import (Ranks, all_gather, all_mean, average_gradients, global_explained_variance, global_mean_std,
                    leave_ranks, rank_seeds, ranks_from_env, start_ranks, training_device)
 from run_bookkeeping import (ETA_WINDOW_UPDATES, MODES_WITH_A_NEW_COLUMN, MetricsLog, Stage, StopFlag, announce,
@@ -97,6 +101,14 @@ class Args:
     """when the last column keeps training from --init-checkpoint (continued base, Memento agent): start a fresh
     Adam and beta = --kl-coeff instead of continuing the checkpoint's Adam state and beta (a new column always
     starts fresh)"""
+    capacity_of_column: int = 0
+    """a fresh network (--memento-buffer, no --init-checkpoint) with its last hidden layer widened (MinAtar's fc
+    128, Table 4.2's conv3 256) so that it trains as many weights as column K of a PNN with its adapters, within 1%:
+    the capacity-matched control fresh_memento_wide (0: the standard widths)"""
+    untrained_earlier_columns: bool = False
+    """Memento-PNN (--init-checkpoint, --memento-buffer, a new column) over frozen columns reset to the
+    initialisation --seed gives them, never trained (with the base's seed: the base column at step 0): the control
+    random_column_pnn, whose gap to Memento-PNN is what the learned features transfer"""
     allow_foreign_buffer: bool = False
     """accept a --memento-buffer that was not made from --init-checkpoint's last column (or a checkpoint in its
     lineage): a deliberate experiment, recorded in the lineage as foreign_buffer"""
@@ -168,12 +180,17 @@ class Args:
     """episodes in the moving average of the game score; best.pt (its earliest maximum) starts once this many
     games have finished"""
     plateau_window_steps: int = 10_000_000
-    """the plateau rule's window: at every multiple of this many agent steps the per-game scores of the last two
-    adjacent windows are compared, and a check passes when the one-sided 95% upper bound (Welch's t) of the
+    """the plateau rule's window: at every multiple of this many agent steps the window's per-game scores are
+    compared with the window before, and a check passes when the one-sided 95% upper bound (Welch's t) of the
     relative improvement (mean_recent - mean_previous) / max(|mean_previous|, 1 point) is below
-    --plateau-min-improvement; a plateau is two passing checks in a row"""
+    --plateau-min-improvement; under --plateau-rule adjacent a plateau is two passing checks in a row"""
     plateau_min_improvement: float = 0.05
-    """relative improvement of the mean game score from one window to the next that still counts as progress"""
+    """relative improvement over an earlier window that still counts as progress (and a dip, below the best)"""
+    plateau_rule: Literal["adjacent", "patience"] = "patience"
+    """patience: a passing check also needs the window to neither beat the best window so far by
+    --plateau-min-improvement (the same bound) nor lie that far below it (a dip); adjacent: the rule before"""
+    plateau_patience_windows: int = 2
+    """the patience rule's plateau: this many passing checks in a row"""
     plateau_min_games: int | None = None
     """a plateau check counts only with at least this many finished games in each of its two windows (one that
     does not count breaks a run of passing checks)"""
@@ -348,10 +365,14 @@ def build_model(stage: Stage, envs, device: torch.device) -> PNN:
         model = PNN.from_checkpoint(stage.resume_ckpt, expect=expect)
     elif stage.parent is not None:
         model = PNN.from_checkpoint(stage.parent, expect=expect)
+        if stage.mode == "random_column_pnn":  # the same columns as the parent's, as they were before training
+            model.reinitialise_columns(seed=args.seed)
         if stage.mode in MODES_WITH_A_NEW_COLUMN:
             model.add_column(seed=args.seed, alpha_init=args.alpha_init)  # Sec. 3.1: alpha in {1, 0.1, 0.01}
     else:
-        model = PNN(obs_shape, num_actions, 1, args.alpha_init, args.mlp_hidden, seed=args.seed)
+        model = PNN(obs_shape, num_actions, 0, args.alpha_init, args.mlp_hidden)
+        wide = capacity_matched_layers(model.arch, args.capacity_of_column) if args.capacity_of_column else None
+        model.add_column(seed=args.seed, layers=wide)
     return model.to(device)
 
 
@@ -376,6 +397,9 @@ def new_lineage(stage: Stage, kl_coeff: float) -> dict:
             "parent_checkpoint_sha256": stage.parent_sha256,
             "memento_buffer": stage.args.memento_buffer, "memento_buffer_sha256": stage.buffer_sha256,
             "foreign_buffer": stage.foreign_buffer,
+            **({"capacity_of_column": stage.args.capacity_of_column} if stage.args.capacity_of_column else {}),
+            **({"earlier_columns": f"untrained (the initialisation of seed {stage.args.seed})"}
+               if stage.mode == "random_column_pnn" else {}),
             # continued: the parent's Adam state and beta; reset (--reset-optimizer) or new: fresh ones
             "optimizer_and_kl_coeff": stage.optimizer_start, "kl_coeff_start": kl_coeff,
             "parent_lineage": stage.parent.get("lineage") if stage.parent else None}
@@ -629,14 +653,15 @@ def check_plateau(run: Run, metrics: dict) -> bool:
         state["plateau_checks"].append(asdict(check))
         metrics.update({f"plateau/{k}": (float(v) if isinstance(v, bool) else v)
                         for k, v in asdict(check).items() if v is not None})
-        if state["plateau_step"] is None and plateau_reached(state["plateau_checks"]):
+        if state["plateau_step"] is None and plateau_reached(state["plateau_checks"], args.plateau_rule,
+                                                             args.plateau_patience_windows):
             state["plateau_step"] = state["global_step"]
             metrics["plateau/plateau_step"] = state["plateau_step"]
             run.log(f"plateau detected at step {state['plateau_step']:,}: mean game score "
                     f"{check.mean_recent:.1f} over the {check.games_recent} games of the last "
                     f"{args.plateau_window_steps:,} agent steps, {check.mean_previous:.1f} before "
                     f"(improvement {check.improvement:+.1%}, 95% upper bound {check.upper_bound:+.1%} < "
-                    f"{args.plateau_min_improvement:.1%}, the second check in a row); best smoothed "
+                    f"{args.plateau_min_improvement:.1%}, the {args.plateau_rule} rule); best smoothed "
                     f"{state['best_score']:.1f} (update {state['best_update']})", flush=True)
             stop = args.stop_on_plateau
     return stop
@@ -748,8 +773,9 @@ def train(args: Args) -> dict:
 # ----- command line: --help in Args' sections, the flags flat as CleanRL's (cli.py) ---------------------------------
 # the first field of each section of Args (as its comments divide it) -> the --help group it opens and its title
 HELP_SECTIONS = {"exp_name": ("run", "Run, logging and hardware"),
-                 "env_id": ("stage", "Game and stage inputs (the six modes: base, fresh Memento, continued base, "
-                                     "Memento-PNN, Memento, PNN on the normal game; see the description above)"),
+                 "env_id": ("stage", "Game and stage inputs (the eight modes: base, fresh Memento, fresh wide, "
+                                     "continued base, Memento-PNN, Memento, PNN on the normal game, PNN over "
+                                     "untrained columns; see the description above)"),
                  "learning_rate": ("ppo", "PPO: Table 4.1 and RLlib's Atari PPO, as the thesis ran it"),
                  "save_every_updates": ("checkpoints", "Checkpoints and plateau")}
 # what a flag does when it is not given, for --help instead of "(default: None)"

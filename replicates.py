@@ -19,7 +19,9 @@ memento_pnn_score_c2, the agent one column fewer) and run folders; writes into -
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,19 +30,25 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+import preregistration
 import stats
 from pipeline_plan import whole_games_json
 from whole_games_report import draw_means_and_ecdfs
 
 # the whole-game agents in table order, and the controls Memento-PNN (score selector) is compared with
+# (an agent that a replicate folder lacks, e.g. the committed results' before it existed, is left out of its report)
 AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "fresh_memento_score",
-          "memento_pnn_score", "memento_pnn_learned")
+          "fresh_memento_wide_score", "random_column_pnn_score", "memento_pnn_score", "memento_pnn_learned")
 PAIRS = (("memento_pnn_score", "base_final"), ("memento_pnn_score", "memento_score"),
          ("memento_pnn_score", "pnn_normal"), ("memento_pnn_score", "fresh_memento_score"),
+         ("memento_pnn_score", "fresh_memento_wide_score"), ("memento_pnn_score", "random_column_pnn_score"),
          ("memento_pnn_score", "base_checkpoint"), ("memento_score", "base_final"), ("memento", "base_final"))
 WHAT_IT_TESTS = {"base_final": "more training on the normal game", "memento_score": "the Memento agent, same switch",
                  "pnn_normal": "a new column on the normal game", "fresh_memento_score": "what the laterals buy",
+                 "fresh_memento_wide_score": "width: the same trainable capacity without laterals",
+                 "random_column_pnn_score": "what the base's learned features transfer",
                  "base_checkpoint": "the checkpoint itself"}
+ALPHA = 0.05  # without a pre-registration (or --alpha)
 
 
 def previous_pnn(context: int) -> str:
@@ -73,6 +81,11 @@ class Args:
     """seed of the bootstrap"""
     context: int = 2
     """the context whose agents to compare (pipeline.py --contexts K >= this): 2 = Table 4.4, 3 = Table 4.5"""
+    preregistration: str | None = None
+    """the pre-registration (preregistration.py) to report against: its primary contrasts first, Holm over each
+    family, every departure from it (default: the one recorded in FOLDER/replicates_sweep.json, if any)"""
+    alpha: float | None = None
+    """the level of the verdicts (default: the pre-registration's, else 0.05)"""
 
 
 class ReportError(ValueError):
@@ -101,12 +114,12 @@ def read_replicates(folder: Path, context: int = 2) -> list[dict]:
         record = read_json(sub / "pipeline.json", "a pipeline record")
         c1 = record.get("selections", {}).get("c1", {})
         base = record["stages"].get(f"c1_base_s{seed}", {})
+        done = [s for s in record["stages"].values() if s.get("status") == "done"]
         r = {"seed": int(seed), "folder": entry["out"], "status": entry.get("status"),
              "plateau_step": (c1.get("plateau_steps") or {}).get(f"c1_base_s{seed}"),
              "checkpoint": c1.get("checkpoint"), "checkpoint_agent_steps": c1.get("checkpoint_agent_steps"),
              "selection": (c1.get("selected") or {}).get(f"c1_base_s{seed}"), "base_wall_s": base.get("wall_s"),
-             "commits": sorted({str(s.get("code", {}).get("commit"))[:12] for s in record["stages"].values()
-                                if s.get("status") == "done"}),
+             "commits": sorted({str(s.get("code", {}).get("commit"))[:12] for s in done}),
              "budget": None, "scores": {}, "shares": {}, "args": record.get("args", {})}
         train = next((s for n, s in record["stages"].items() if n.startswith(f"c{context}_") and s.get("argv")),
                      None)
@@ -163,33 +176,70 @@ def agent_table(matrices: dict[str, np.ndarray], resamples: int, seed: int, repl
         mean = stats.estimate([list(m)], stats.mean, resamples, seed, shared_games=True)
         iqm = stats.estimate([list(m)], stats.iqm, resamples, seed, shared_games=True)
         t = stats.t_interval(means)
+        runs = stats.run_iqm(means, resamples, seed)  # rliable's IQM over runs: of the base means, CI over bases
         table[agent] = {"n_replicates": int(m.shape[0]), "games_per_replicate": int(m.shape[1]),
                         "distinct_scores": int(np.unique(m).size),
                         "mean": [mean.value, mean.ci_low, mean.ci_high], "iqm": [iqm.value, iqm.ci_low, iqm.ci_high],
+                        "iqm_over_runs": [runs.value, runs.ci_low, runs.ci_high],
                         "t_interval": list(t) if t else None, "replicate_means": means.tolist(),
                         "column_shares": np.mean(shares, axis=0).tolist() if shares else None}
     return table
 
 
-def pair_table(matrices: dict[str, np.ndarray], resamples: int, seed: int, context: int = 2) -> dict:
+def contrasts(context: int, prereg: preregistration.Preregistration | None) -> list[tuple[tuple[str, str], str]]:
+    """(X, Y) and its family for Holm: the pre-registered primary and secondary contrasts first, every other one
+    exploratory; without a pre-registration all of them form one family ("all")."""
+    if prereg is None:
+        return [(p, "all") for p in pairs_of(context)]
+    planned = [(p, "primary") for p in prereg.primary] + [(p, "secondary") for p in prereg.secondary]
+    return planned + [(p, "exploratory") for p in pairs_of(context) if p not in {q for q, _ in planned}]
+
+
+def verdict(n: int, p_holm: float, difference: float, alpha: float, family_size: int = 1) -> str:
+    """Higher / lower only when the Holm-adjusted sign-flip p is below alpha; with so few bases that the test can
+    never reach alpha (2^(1-n) >= alpha, or Holm's m 2^(1-n) >= alpha in a family of m) or with one base there is
+    no verdict over bases, and it says so."""
+    if n < 2:
+        return f"no verdict over {n} base"
+    if stats.sign_flip_min_p(n) >= alpha:
+        return f"not testable with {n} bases"
+    if family_size * stats.sign_flip_min_p(n) >= alpha:
+        return f"not testable with {n} bases in a family of {family_size} (Holm)"
+    return ("higher" if difference > 0 else "lower") if p_holm < alpha else "not distinguishable"
+
+
+def pair_table(matrices: dict[str, np.ndarray], resamples: int, seed: int, context: int = 2,
+               prereg: preregistration.Preregistration | None = None, alpha: float = ALPHA) -> dict:
     table = {}
-    for x, y in pairs_of(context):
+    for (x, y), family in contrasts(context, prereg):
         if x not in matrices or y not in matrices:
             continue
         d = stats.paired_difference(matrices[x], matrices[y], stats.mean, resamples, seed)
-        t = stats.t_interval((matrices[x] - matrices[y]).mean(1))
+        per_base = (matrices[x] - matrices[y]).mean(1)
+        t = stats.t_interval(per_base)
         per_game = stats.probability_of_improvement(list(matrices[x]), list(matrices[y]), resamples, seed,
                                                     shared_games=True)
         per_run = stats.run_probability_of_improvement(matrices[x].mean(1), matrices[y].mean(1), resamples, seed)
-        low = d.ci_low if t is None else max(d.ci_low, t[1])  # the verdict needs both intervals to agree
+        paired = stats.paired_probability_of_improvement(matrices[x].mean(1), matrices[y].mean(1), resamples, seed)
+        flip = stats.sign_flip_test(per_base, seed)
+        low = d.ci_low if t is None else max(d.ci_low, t[1])  # the intervals' rule needs both to agree
         high = d.ci_high if t is None else min(d.ci_high, t[2])
-        verdict = ("higher" if d.ci_low > 0 and (t is None or t[1] > 0) else
-                   "lower" if d.ci_high < 0 and (t is None or t[2] < 0) else "not distinguishable")
+        intervals = ("— (1 base: no t-interval)" if t is None else
+                     "higher" if d.ci_low > 0 and t[1] > 0 else "lower" if d.ci_high < 0 and t[2] < 0 else
+                     "not distinguishable")
         table[f"{x}_minus_{y}"] = {"x": x, "y": y, "difference": [d.value, d.ci_low, d.ci_high],
                                    "t_interval": list(t) if t else None,
                                    "p_per_game": [per_game.value, per_game.ci_low, per_game.ci_high],
                                    "p_per_run": [per_run.value, per_run.ci_low, per_run.ci_high],
-                                   "verdict": verdict, "both_agree": [low, high]}
+                                   "p_paired_over_bases": [paired.value, paired.ci_low, paired.ci_high],
+                                   "sign_flip": dataclasses.asdict(flip), "family": family,
+                                   "interval_verdict": intervals, "both_agree": [low, high]}
+    for family in dict.fromkeys(p["family"] for p in table.values()):  # Holm within each family
+        members = [p for p in table.values() if p["family"] == family]
+        for p, adjusted in zip(members, stats.holm([p["sign_flip"]["p_two_sided"] for p in members])):
+            p.update({"p_holm": float(adjusted), "family_size": len(members),
+                      "verdict": verdict(p["sign_flip"]["n"], float(adjusted), p["sign_flip"]["mean"], alpha,
+                                         len(members))})
     return table
 
 
@@ -211,9 +261,20 @@ def compact_curve(metrics_path: Path, points: int = CURVE_POINTS) -> dict | None
     return curve
 
 
-def write_curves(folder: Path, out: Path, replicates: list[dict]) -> list[str]:
+def write_curves(folder: Path, out: Path, replicates: list[dict], previous: list[str]) -> list[str]:
+    """Each run's compact curve; a replicate without its run folders (a committed results folder) keeps the curves
+    an earlier report listed (`previous`), copied into `out` when they are elsewhere: a redraw loses nothing."""
     written = []
     for r in replicates:
+        if not (folder / r["folder"] / "runs").is_dir():
+            for c in (c for c in previous if c.startswith(f"curves/{r['folder']}/")):
+                source = out / c if (out / c).is_file() else folder / c
+                if source.is_file() and source != out / c:
+                    (out / c).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(source, out / c)
+                if (out / c).is_file():
+                    written.append(c)
+            continue
         for run in sorted((folder / r["folder"] / "runs").glob("*")):
             curve = compact_curve(run / "metrics.jsonl")
             if curve is None:
@@ -261,7 +322,7 @@ def markdown(result: dict) -> str:
                   f"alike); memento_pnn_score_c{context - 1} is Memento-PNN with one column fewer, on the same games.")
     if not agents:
         md.append("\nNo replicate has whole games yet.")
-        return "\n".join(md) + "\n"
+        return "\n".join(md + departure_lines(result)) + "\n"
     games = next(iter(agents.values()))["games_per_replicate"]
     md += ["", "## Whole games from the real start\n",
            f"{n} replicates x {games} games per agent, whole-game seed {result['whole_game_seed']} (disjoint from the "
@@ -270,27 +331,68 @@ def markdown(result: dict) -> str:
            f"replicates and game indices together ({result['bootstrap']['resamples']:,} resamples, seed "
            f"{result['bootstrap']['seed']}); t-interval: Student's t over the {n} replicate means (what {n} bases "
            f"support).\n",
-           "| agent | replicates | mean [95% CI] | IQM [95% CI] | t-interval over replicate means | replicate means "
-           "| agent steps per column |", "|---|---|---|---|---|---|---|"]
+           "| agent | replicates | mean [95% CI] | IQM [95% CI] | IQM over runs [95% CI] | t-interval over replicate "
+           "means | replicate means | agent steps per column |", "|---|---|---|---|---|---|---|---|"]
     for agent, a in agents.items():
         shares = a["column_shares"]
         share_text = "—" if not shares else ", ".join(f"c{i + 1} {x:.2f}" for i, x in enumerate(shares))
         if shares and max(shares[1:], default=0.0) < 0.01:
             share_text += " (never hands over: plays as column 1)"
-        md.append(f"| {agent} | {a['n_replicates']} | {ci(a['mean'])} | {ci(a['iqm'])} | {ci(a['t_interval'])} | "
+        md.append(f"| {agent} | {a['n_replicates']} | {ci(a['mean'])} | {ci(a['iqm'])} | {ci(a['iqm_over_runs'])} | "
+                  f"{ci(a['t_interval'])} | "
                   f"{', '.join(f'{m:.2f}' for m in a['replicate_means'])} | {share_text} |")
-    md += ["", "## Paired differences\n",
-           "X − Y game by game on the same replicates and games. P(X > Y) per game: the chance that a random game "
-           "of X scores above a random game of Y (ties 1/2), its CI from the shared resample; per run: rliable's, "
-           "over replicate means, its CI from resampling each agent's replicates. Verdict: higher / lower when the "
-           "bootstrap CI and the t-interval of the difference both exclude 0.\n",
-           "| X − Y | what Y tests | difference [95% CI] | t-interval | P(X > Y) per game | P(X > Y) per run "
-           "(rliable) | verdict |", "|---|---|---|---|---|---|---|"]
-    for p in pairs.values():
-        what = WHAT_IT_TESTS.get(p["y"], "what the newest column adds" if p["y"].startswith("memento_pnn") else "")
-        md.append(f"| {p['x']} − {p['y']} | {what} | {ci(p['difference'])} | "
-                  f"{ci(p['t_interval'])} | {ci(p['p_per_game'], 3)} | {ci(p['p_per_run'], 3)} | {p['verdict']} |")
-    return "\n".join(md) + "\n"
+    md += ["", "IQM: of the pooled games; IQM over runs: rliable's aggregate IQM of the replicate means, its CI from "
+           "resampling replicates.", ""]
+    return "\n".join(md + pair_sections(result)) + "\n"
+
+
+FAMILY_TITLES = {"all": "All contrasts, one family", "primary": "Primary contrasts (pre-registered)",
+                 "secondary": "Secondary contrasts (pre-registered)",
+                 "exploratory": "Exploratory contrasts (not pre-registered)"}
+
+
+def pair_sections(result: dict) -> list[str]:
+    """The paired differences, one table per Holm family (primary first), then the pre-registration's departures."""
+    pairs, n, alpha = result["pairs"], len(result["replicate_seeds"]), result["alpha"]
+    min_p = stats.sign_flip_min_p(n)
+    md = ["## Paired differences\n",
+          "X − Y game by game on the same replicates and games. P(X > Y) per game: the chance that a random game "
+          "of X scores above a random game of Y (ties 1/2), its CI from the shared resample; per run: rliable's, "
+          "over replicate means, its CI from resampling each agent's replicates; over bases: the fraction of bases "
+          "where X's mean is above Y's (ties 1/2), its CI from resampling bases. Sign-flip p: the exact paired "
+          "sign-flip test of the mean difference over the bases (two-sided); Holm p: Holm-adjusted within the "
+          f"contrast's family. Verdict: higher / lower when the Holm p is below alpha {alpha:g}. Intervals: the "
+          "earlier rule, higher / lower when the bootstrap CI and the t-interval both exclude 0.\n",
+          f"With {n} bases the smallest two-sided sign-flip p is 2^(1-{n}) = {min_p:.4g}"
+          + (f", not below alpha {alpha:g}: no contrast can be called higher or lower by the test (not testable)."
+             if min_p >= alpha else f"; after Holm over a family of m contrasts the smallest is m x {min_p:.4g}.")]
+    if result.get("preregistration") is None:
+        md.append(f"No pre-registration: the {len(pairs)} contrasts form one family for Holm (read them as "
+                  f"exploratory).")
+    else:
+        pre = result["preregistration"]
+        md += ["", f"Pre-registration: `{pre['path']}` (sha256 {pre['sha256'][:12]}): {pre['test']}, "
+                   f"{pre['correction']} within each family, alpha {pre['alpha']:g}; exclusion: {pre['exclusion']}. "
+                   f"Expectation: {' '.join(pre['expectation'].split())}"]
+    for family in dict.fromkeys(p["family"] for p in pairs.values()):
+        members = [p for p in pairs.values() if p["family"] == family]
+        md += ["", f"### {FAMILY_TITLES[family]}: Holm over {len(members)}\n",
+               "| X − Y | what Y tests | difference [95% CI] | t-interval | P(X > Y) per game | P(X > Y) per run "
+               "(rliable) | P(X > Y) over bases | sign-flip p | Holm p | verdict | intervals |",
+               "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for p in members:
+            what = WHAT_IT_TESTS.get(p["y"], "what the newest column adds" if p["y"].startswith("memento_pnn") else "")
+            md.append(f"| {p['x']} − {p['y']} | {what} | {ci(p['difference'])} | {ci(p['t_interval'])} | "
+                      f"{ci(p['p_per_game'], 3)} | {ci(p['p_per_run'], 3)} | {ci(p['p_paired_over_bases'], 3)} | "
+                      f"{p['sign_flip']['p_two_sided']:.4f} | {p['p_holm']:.4f} | {p['verdict']} | "
+                      f"{p['interval_verdict']} |")
+    return md + departure_lines(result)
+
+
+def departure_lines(result: dict) -> list[str]:
+    if result.get("preregistration") is None:
+        return []
+    return ["", "## Departures from the pre-registration\n", *([f"- {d}" for d in result["departures"]] or ["None."])]
 
 
 def plot(path: Path, result: dict, matrices: dict[str, np.ndarray]) -> None:
@@ -310,25 +412,72 @@ def plot(path: Path, result: dict, matrices: dict[str, np.ndarray]) -> None:
     plt.close(fig)
 
 
+def find_preregistration(folder: Path, given: str | None) -> preregistration.Preregistration | None:
+    """--preregistration, else the file replicates_sweep.json records (its path as recorded, or beside FOLDER)."""
+    if given:
+        return preregistration.load(given)
+    recorded = read_json(folder / "replicates_sweep.json", "the record of pipeline.py --replicates").get(
+        "preregistration")
+    if not recorded:
+        return None
+    for path in (Path(recorded["path"]), folder / recorded["path"], folder / Path(recorded["path"]).name):
+        if path.is_file():
+            return preregistration.load(path)
+    raise ReportError(f"{folder / 'replicates_sweep.json'}: field 'preregistration.path' is {recorded['path']}, not "
+                      f"found (nor in {folder}): expected the pre-registration file, pass it with --preregistration")
+
+
+def departures(folder: Path, prereg: preregistration.Preregistration, replicates: list[dict], seeds: list[int],
+               matrices: dict, context: int, alpha: float) -> list[str]:
+    """preregistration.departures over the sweep's records, and what only the report sees: a planned contrast or
+    agent without whole games, a plateaued base outside the statistics, another alpha."""
+    sweep = read_json(folder / "replicates_sweep.json", "the record of pipeline.py --replicates")
+    records = {r["seed"]: read_json(folder / r["folder"] / "pipeline.json", "a pipeline record") for r in replicates}
+    out = preregistration.departures(prereg, sweep, records)
+    if matrices:  # with no whole games at all, the markdown says so once
+        out += [f"agent {a} has no whole games in every replicate: not reported" for a in prereg.agents
+                if a not in matrices]
+        planned = contrasts(context, prereg)[:len(prereg.primary) + len(prereg.secondary)]
+        out += [f"{family} contrast {x} − {y} is not reported: {', '.join(a for a in (x, y) if a not in matrices)} "
+                f"has no whole games" for (x, y), family in planned if x not in matrices or y not in matrices]
+        out += [f"seed {r['seed']} is done but not in the statistics" for r in replicates
+                if r["status"] == "done" and r["seed"] not in seeds]
+    if alpha != prereg.alpha:
+        out.append(f"--alpha {alpha:g} differs from the pre-registration's 'analysis.alpha' {prereg.alpha:g}")
+    return out
+
+
 def report(args: Args) -> dict:
     folder = Path(args.folder)
     out = Path(args.out) if args.out else folder
-    out.mkdir(parents=True, exist_ok=True)
     if args.context < 2:
         raise ReportError(f"--context {args.context}: expected >= 2 (context 1 has no compared agents)")
     replicates = read_replicates(folder, args.context)
+    prereg = find_preregistration(folder, args.preregistration)
+    alpha = args.alpha if args.alpha is not None else prereg.alpha if prereg else ALPHA
+    if not 0 < alpha < 1:
+        raise ReportError(f"--alpha {alpha}: expected a number in (0, 1)")
+    out.mkdir(parents=True, exist_ok=True)
     matrices, seeds = score_matrices(replicates, args.context)
     env_id = next((r["args"].get("env_id") for r in replicates if r["args"]), "?")
+    stem = output_stem(args.context)
+    previous = out / f"{stem}.json" if (out / f"{stem}.json").is_file() else folder / f"{stem}.json"
+    previous_curves = read_json(previous, "an earlier report").get("curves", []) if previous.is_file() else []
     result = {"env_id": env_id, "context": args.context, "replicate_seeds": seeds,
               "whole_game_seed": next((r.get("whole_game_seed") for r in replicates if r["scores"]), None),
               "commits": sorted({c for r in replicates for c in r["commits"]}),
               "bootstrap": {"resamples": args.bootstrap_resamples, "seed": args.bootstrap_seed,
                             "confidence": stats.CONFIDENCE},
+              "alpha": alpha, "test": "sign-flip exact paired over bases, Holm within each family",
+              "preregistration": None if prereg is None else {
+                  k: v for k, v in dataclasses.asdict(prereg).items()},
               "replicates": [{k: v for k, v in r.items() if k not in ("scores", "shares", "args")} for r in replicates],
               "agents": agent_table(matrices, args.bootstrap_resamples, args.bootstrap_seed, replicates),
-              "pairs": pair_table(matrices, args.bootstrap_resamples, args.bootstrap_seed, args.context)}
-    result["curves"] = write_curves(folder, out, replicates)
-    stem = output_stem(args.context)
+              "pairs": pair_table(matrices, args.bootstrap_resamples, args.bootstrap_seed, args.context, prereg,
+                                  alpha)}
+    if prereg is not None:
+        result["departures"] = departures(folder, prereg, replicates, seeds, matrices, args.context, alpha)
+    result["curves"] = write_curves(folder, out, replicates, previous_curves)
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1) + "\n")
     (out / f"{stem}.md").write_text(markdown(result))
     if matrices:
@@ -340,13 +489,16 @@ def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
     try:
         result = report(args)
-    except ReportError as e:
+    except (ReportError, preregistration.PreregistrationError) as e:
         raise SystemExit(f"error: {' '.join(str(e).split())}") from None
     out = Path(args.out or args.folder)
     print(f"{result['env_id']}, context {args.context}: {len(result['replicate_seeds'])} replicates in the "
           f"statistics; {out / (output_stem(args.context) + '.md')}")
     for p in result["pairs"].values():
-        print(f"  {p['x']} - {p['y']}: {ci(p['difference'])} (t {ci(p['t_interval'])}): {p['verdict']}")
+        print(f"  {p['x']} - {p['y']}: {ci(p['difference'])} (t {ci(p['t_interval'])}), sign-flip p "
+              f"{p['sign_flip']['p_two_sided']:.4f}, Holm ({p['family']}) {p['p_holm']:.4f}: {p['verdict']}")
+    for d in result.get("departures", []):
+        print(f"  departure: {d}")
     return 0
 
 

@@ -53,13 +53,16 @@ from whole_games_report import fmt, game_name, plural, read_whole_games, write_w
 # Table 4.4's compared agents, in its column order (pnn_normal: a new column on the normal game, issue 20.3)
 AGENTS = ("base_final", "pnn_normal", "memento", "memento_pnn")
 AGENT_OF_MODE = {"base": "base", "continued_base": "base_final", "memento": "memento", "memento_pnn": "memento_pnn",
-                 "pnn_normal": "pnn_normal", "fresh_memento": "fresh_memento"}
+                 "pnn_normal": "pnn_normal", "fresh_memento": "fresh_memento", "fresh_memento_wide": "fresh_memento_wide",
+                 "random_column_pnn": "random_column_pnn"}
 MODE_OF_AGENT = {a: m for m, a in AGENT_OF_MODE.items()}
-MEMENTO_AGENTS = ("memento", "memento_pnn", "fresh_memento")  # trained from Memento start states: their gain differs from the score
+MEMENTO_AGENTS = ("memento", "memento_pnn", "fresh_memento", "fresh_memento_wide", "random_column_pnn")  # trained from Memento start states: their gain differs from the score
 LABEL = {"base": "Base", "base_final": "Base final", "pnn_normal": "PNN-normal", "memento": "Memento",
-         "memento_pnn": "Memento-PNN", "fresh_memento": "Fresh on Memento"}
+         "memento_pnn": "Memento-PNN", "fresh_memento": "Fresh on Memento", "fresh_memento_wide": "Fresh wide on Memento",
+         "random_column_pnn": "PNN over an untrained column"}
 COLOR = {"base": "tab:blue", "base_final": "tab:green", "pnn_normal": "tab:purple", "memento": "goldenrod",
-         "memento_pnn": "tab:red", "fresh_memento": "tab:gray"}
+         "memento_pnn": "tab:red", "fresh_memento": "tab:gray", "fresh_memento_wide": "tab:brown",
+         "random_column_pnn": "tab:pink"}
 MANIFEST = "report_manifest.json"
 
 
@@ -206,8 +209,11 @@ def mode_from_args(args: dict, hint: str | None) -> str:
     add = args.get("add_column")
     add = True if add in (True, "yes", "true", "add") else False if add in (False, "no", "false") else None
     if not args.get("init_checkpoint"):
-        return "fresh_memento" if args.get("memento_buffer") else "base"
+        return (("fresh_memento_wide" if args.get("capacity_of_column") else "fresh_memento")
+                if args.get("memento_buffer") else "base")
     if args.get("memento_buffer"):
+        if args.get("untrained_earlier_columns"):
+            return "random_column_pnn"
         return "memento" if add is False else "memento_pnn"
     return "pnn_normal" if add is True else "continued_base"  # an explicit --add-column without a buffer
 
@@ -225,7 +231,8 @@ def read_run(run_dir: Path, hint: str | None = None, name: str | None = None) ->
     else:  # no checkpoint yet (a run that just started): what its stage or args say
         mode = mode_from_args(args, hint)
         parent = load_checkpoint(parent_path) if parent_path else None
-        column = 1 if parent is None else int(parent["column"]) + (mode in ("memento_pnn", "pnn_normal"))
+        column = 1 if parent is None else int(parent["column"]) + (mode in ("memento_pnn", "pnn_normal",
+                                                                          "random_column_pnn"))
         parent_sha = sha256(parent_path) if parent_path else None
         env_id = args.get("env_id") or (parent["env"]["env_id"] if parent else "?")
     if mode not in AGENT_OF_MODE:

@@ -27,11 +27,12 @@ from ranks import Ranks, all_gather, any_rank, check_split, parameters_sha256
 # flags a resume may change: how long the run goes on, where it reports, how it runs; not what it learns
 RESUME_MAY_CHANGE = ("total_timesteps", "wandb_mode", "wandb_project", "wandb_entity", "wandb_group",
                      "wandb_job_type", "save_every_updates", "stop_on_plateau", "plateau_window_steps",
-                     "plateau_min_improvement", "plateau_min_games", "candidate_every_steps", "torch_threads",
+                     "plateau_min_improvement", "plateau_min_games", "plateau_rule",
+                     "plateau_patience_windows", "candidate_every_steps", "torch_threads",
                      "cuda", "device")
 # a flag's value before it existed: a checkpoint written by an older trainer resumes the way it ran (its
 # continued runs started a fresh Adam and beta)
-VALUE_BEFORE_THE_FLAG = {"kl_adaptation": "eq2.32", "reset_optimizer": True}
+VALUE_BEFORE_THE_FLAG = {"kl_adaptation": "eq2.32", "reset_optimizer": True, "plateau_rule": "adjacent"}
 
 
 def flag(name: str) -> str:
@@ -88,14 +89,28 @@ def foreign_buffer_reason(provenance: dict, ckpt: dict, checkpoint_sha256: str) 
     return None
 
 
-MODES_WITH_A_NEW_COLUMN = ("memento_pnn", "pnn_normal")
+MODES_WITH_A_NEW_COLUMN = ("memento_pnn", "pnn_normal", "random_column_pnn")
+FRESH_MODES = ("base", "fresh_memento", "fresh_memento_wide")  # a new network: no checkpoint, no column to add
 
 
-def stage_mode(init_checkpoint: str | None, memento_buffer: str | None, add_column: bool | None) -> str:
-    """The mode the stage flags choose; --add-column unset adds a column with a Memento buffer and not without."""
+def stage_mode(init_checkpoint: str | None, memento_buffer: str | None, add_column: bool | None,
+               capacity_of_column: int = 0, untrained_earlier_columns: bool = False) -> str:
+    """The mode the stage flags choose; --add-column unset adds a column with a Memento buffer and not without. The
+    two controls' flags are refused (one line) outside the mode they define."""
+    if capacity_of_column and (init_checkpoint or not memento_buffer or capacity_of_column < 2):
+        raise SystemExit(f"error: --capacity-of-column {capacity_of_column}: expected K >= 2 with --memento-buffer and "
+                         f"no --init-checkpoint (a fresh network as wide as column K: fresh_memento_wide)")
     if not init_checkpoint:  # a fresh network: on the normal game, or on the Memento env (the no-laterals control)
-        return "fresh_memento" if memento_buffer else "base"
+        if untrained_earlier_columns:
+            raise SystemExit("error: --untrained-earlier-columns needs --init-checkpoint and --memento-buffer (the "
+                             "columns to reset under a new Memento-PNN column)")
+        return ("fresh_memento_wide" if capacity_of_column else "fresh_memento") if memento_buffer else "base"
     adds_a_column = bool(memento_buffer) if add_column is None else add_column
+    if untrained_earlier_columns:
+        if not (memento_buffer and adds_a_column):
+            raise SystemExit("error: --untrained-earlier-columns: expected --memento-buffer and a new column (the "
+                             "control random_column_pnn is Memento-PNN over untrained columns)")
+        return "random_column_pnn"
     if memento_buffer:
         return "memento_pnn" if adds_a_column else "memento"
     return "pnn_normal" if adds_a_column else "continued_base"
@@ -284,7 +299,7 @@ def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
 class Stage:
     """What the flags (or the resumed run) ask for, checked against each other before anything is built."""
     args: object  # the trainer's Args, with a resume's saved flags and --add-column resolved
-    mode: str  # base, continued_base, memento_pnn, memento, pnn_normal or fresh_memento
+    mode: str  # base, continued_base, memento_pnn, memento, pnn_normal, fresh_memento(_wide) or random_column_pnn
     env_id: str
     resume_ckpt: dict | None  # --resume's latest.pt
     parent: dict | None  # --init-checkpoint's checkpoint (a new stage; a resume was checked when its run started)
@@ -344,9 +359,10 @@ def stage_inputs(args, ranks: Ranks) -> Stage:
         raise SystemExit(f"error: {'--add-column' if args.add_column else '--no-add-column'} needs "
                          f"--init-checkpoint (the columns to add to or to continue)")
     else:
-        mode = stage_mode(args.init_checkpoint, args.memento_buffer, args.add_column)
+        mode = stage_mode(args.init_checkpoint, args.memento_buffer, args.add_column, args.capacity_of_column,
+                          args.untrained_earlier_columns)
     # args.json and the checkpoints hold what --add-column resolved to (None: a base run, no column to add)
-    args = replace(args, add_column=None if mode in ("base", "fresh_memento") else mode in MODES_WITH_A_NEW_COLUMN)
+    args = replace(args, add_column=None if mode in FRESH_MODES else mode in MODES_WITH_A_NEW_COLUMN)
     # a fresh Adam and beta = --kl-coeff, or the parent's when its last column keeps training (issue 20.4)
     optimizer_start = ("new" if resume_ckpt is not None or mode not in ("continued_base", "memento")
                        else "reset" if args.reset_optimizer else "continued")

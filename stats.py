@@ -1,5 +1,6 @@
 """stats.py — the statistics every table of report.py and replicates.py uses: mean, IQM, bootstrap CIs over runs
-and games, paired differences, a t-interval over replicates, and two probabilities of improvement.
+and games, paired differences, a t-interval over replicates, two probabilities of improvement, and over bases the
+exact sign-flip test, Holm's correction, the IQM over runs and the paired P(X > Y).
 
 The definitions are rliable's (Agarwal et al. 2021, "Deep RL at the edge of the statistical precipice"), written out
 here with numpy because rliable 1.2.0 cannot be used in this environment: its dependency arch 7.2 fails to
@@ -36,7 +37,46 @@ synthetic runs that share 200 games: score[r, g] = run_sd N_r + game_sd N_g + no
 When the games dominate (rows 1-2) the shared bootstrap holds its 95% and the independent one does not; when the
 runs (bases) differ, the percentile bootstrap over 3-10 runs is too narrow (0.76-0.87) and the t-interval over the
 run means covers (0.91-0.96), while it fails when the games dominate (the run means share the games' noise). Neither
-interval alone is safe at 3-10 replicates: replicates.py's verdict asks both to exclude 0.
+interval alone is safe at 3-10 replicates: replicates.py's verdict rests on the sign-flip test below (Holm-adjusted),
+and its "intervals" column keeps the earlier rule (both intervals exclude 0).
+
+Over bases (one number per base: its mean, or the mean of a paired difference; replicates.py):
+  - sign_flip_test: the exact paired sign-flip (permutation) test of the mean difference over n bases: under the
+    null each base's difference is symmetric about 0, so all 2^n sign patterns are equally likely; the two-sided p is
+    the fraction of patterns whose |mean| reaches the observed one (the identity counted). Its smallest two-sided p is
+    2 / 2^n = 2^(1-n): 0.0625 with 5 bases (never below alpha 0.05), 2/64 = 0.031 with 6, 2/256 = 0.0078 with 8.
+    Exact up to 20 bases; above, a seeded Monte Carlo of 200,000 flips (exact=False, p = (1 + hits) / (1 + flips)).
+  - holm: Holm-Bonferroni step-down adjusted p-values over a family of contrasts.
+  - run_iqm: rliable's aggregate IQM over runs: the IQM of the n run-level scores (base means), with a bootstrap CI
+    over runs; beside estimate(..., iqm), which is the IQM of the pooled games.
+  - paired_probability_of_improvement: the fraction of bases where X's base mean exceeds Y's (ties 1/2), with a
+    bootstrap CI over bases (the same bases drawn for both).
+
+The sign-flip test under the null and under a shift, measured by `python stats.py sign-flip` (2026-12-21, 10,000
+simulated experiments per row, alpha 0.05 two-sided; rejection rate, t-test over bases beside it):
+
+    bases  noise shift   min p exact size sign-flip t-test
+        5 normal   0.0  0.0625     0.0000     0.000  0.046
+        5 normal   1.0  0.0625     0.0000     0.000  0.398
+        5     t2   0.0  0.0625     0.0000     0.000  0.036
+        5     t2   1.0  0.0625     0.0000     0.000  0.228
+        6 normal   0.0  0.0312     0.0312     0.030  0.050
+        6 normal   1.0  0.0312     0.0312     0.350  0.502
+        6     t2   0.0  0.0312     0.0312     0.029  0.031
+        6     t2   1.0  0.0312     0.0312     0.237  0.274
+        8 normal   0.0  0.0078     0.0469     0.044  0.046
+        8 normal   1.0  0.0078     0.0469     0.654  0.677
+        8     t2   0.0  0.0078     0.0469     0.044  0.030
+        8     t2   1.0  0.0078     0.0469     0.408  0.360
+       12 normal   0.0  0.0005     0.0498     0.050  0.049
+       12 normal   1.0  0.0005     0.0498     0.882  0.883
+       12     t2   0.0  0.0005     0.0498     0.050  0.035
+       12     t2   1.0  0.0005     0.0498     0.504  0.458
+
+Under the null (shift 0) the sign-flip test rejects at most its exact size (<= alpha, 0 with 5 bases: it cannot
+reject at all), with normal and heavy-tailed noise alike; the t-test's rate drifts below alpha with heavy tails and
+its validity rests on normality that 5-10 bases cannot check. Power at a shift of one noise sd: 0.35 with 6 bases,
+0.65 with 8, 0.88 with 12 (normal noise).
 """
 
 from __future__ import annotations
@@ -242,6 +282,134 @@ def run_probability_of_improvement(x_means, y_means, num_resamples: int = NUM_RE
     return Estimate(prob_greater(x, y), low, high, int(x.size), int(x.size))
 
 
+# ----- over bases: one number per base -----------------------------------------------------------------------------
+EXACT_MAX_N = 20  # 2^20 sign patterns (8 MB of sums) is exact in well under a second; above, Monte Carlo
+MONTE_CARLO_FLIPS = 200_000
+TIE_TOLERANCE = 1e-9  # relative to sum |d|: a flip whose sum equals the observed one up to rounding reaches it
+
+
+@dataclass(frozen=True)
+class SignFlip:
+    mean: float  # the observed statistic: the mean of the per-base differences
+    p_two_sided: float  # P(|mean of a flip| >= |observed|)
+    p_greater: float  # one-sided, alternative mean > 0: P(mean of a flip >= observed)
+    p_less: float  # one-sided, alternative mean < 0: P(mean of a flip <= observed)
+    n: int  # bases
+    flips: int  # sign patterns counted: 2^n exact, else the Monte Carlo's draws (+ the identity)
+    exact: bool
+
+
+def sign_flip_min_p(n: int) -> float:
+    """The smallest two-sided p the exact sign-flip test can give with n bases: the identity and its mirror, 2 / 2^n."""
+    return 1.0 if n < 1 else 2.0 ** (1 - n)
+
+
+def sign_flip_test(differences, seed: int = BOOTSTRAP_SEED, monte_carlo_flips: int = MONTE_CARLO_FLIPS) -> SignFlip:
+    """The paired sign-flip test of mean(d) = 0 over bases (d_i: base i's mean difference X - Y): exact over all 2^n
+    sign patterns for n <= EXACT_MAX_N, else a seeded Monte Carlo that counts the identity (p >= 1 / (1 + flips))."""
+    d = np.asarray(differences, float).reshape(-1)
+    if d.size == 0 or not np.isfinite(d).all():
+        raise ValueError(f"sign_flip_test: expected at least one finite per-base difference, got {d.tolist()}")
+    observed = float(d.sum())
+    tol = TIE_TOLERANCE * max(float(np.abs(d).sum()), 1e-300)
+    if d.size <= EXACT_MAX_N:
+        sums = np.zeros(1)
+        for x in d:  # every sign pattern's sum, by doubling: 2^n values
+            sums = np.concatenate([sums + x, sums - x])
+        greater, less = sums >= observed - tol, sums <= observed + tol
+        both = np.abs(sums) >= abs(observed) - tol
+        return SignFlip(observed / d.size, float(both.mean()), float(greater.mean()), float(less.mean()), int(d.size),
+                        int(sums.size), True)
+    rng = np.random.default_rng(seed)
+    counts, done = np.zeros(3), 0
+    while done < monte_carlo_flips:  # in chunks: memory stays ~10 MB whatever n
+        k = min(monte_carlo_flips - done, max(1, 1_000_000 // d.size))
+        sums = (rng.choice([-1.0, 1.0], size=(k, d.size)) * d).sum(1)
+        counts += [(np.abs(sums) >= abs(observed) - tol).sum(), (sums >= observed - tol).sum(),
+                   (sums <= observed + tol).sum()]
+        done += k
+    both, greater, less = (1 + counts) / (1 + monte_carlo_flips)
+    return SignFlip(observed / d.size, float(both), float(greater), float(less), int(d.size), monte_carlo_flips + 1,
+                    False)
+
+
+def sign_flip_p_value(differences) -> float:
+    """The two-sided p of sign_flip_test: with 5 bases at least 2/32 = 0.0625, with 8 at least 2/256."""
+    return sign_flip_test(differences).p_two_sided
+
+
+def holm(p_values) -> np.ndarray:
+    """Holm-Bonferroni adjusted p-values (step-down): the i-th smallest p times (m - i + 1), made monotone in that
+    order and capped at 1; reject where adjusted < alpha (the family-wise error rate stays <= alpha)."""
+    p = np.asarray(p_values, float).reshape(-1)
+    if ((p < 0) | (p > 1) | ~np.isfinite(p)).any():
+        raise ValueError(f"holm: expected p-values in [0, 1], got {p.tolist()}")
+    order = np.argsort(p, kind="stable")
+    adjusted = np.empty_like(p)
+    adjusted[order] = np.minimum(1.0, np.maximum.accumulate((p.size - np.arange(p.size)) * p[order]))
+    return adjusted
+
+
+def run_iqm(run_scores, num_resamples: int = NUM_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+            confidence: float = CONFIDENCE) -> Estimate:
+    """rliable's aggregate IQM over runs for one task: the IQM of the n run-level scores (e.g. base means), with a
+    percentile bootstrap CI that draws n runs with replacement. n_games is n (one score per run)."""
+    x = np.asarray(run_scores, float).reshape(-1)
+    _check([[x]], "run_iqm")
+    boot = iqm(x[np.random.default_rng(seed).integers(0, x.size, size=(num_resamples, x.size))], axis=-1)
+    low, high = _percentiles(boot, confidence)
+    return Estimate(float(iqm(x)), low, high, int(x.size), int(x.size))
+
+
+def paired_probability_of_improvement(x_means, y_means, num_resamples: int = NUM_RESAMPLES,
+                                      seed: int = BOOTSTRAP_SEED, confidence: float = CONFIDENCE) -> Estimate:
+    """P(X > Y) paired over bases: the fraction of bases where X's base mean exceeds Y's on the same base (ties 1/2),
+    with a bootstrap CI that draws the same bases for both agents."""
+    x, y = np.asarray(x_means, float).reshape(-1), np.asarray(y_means, float).reshape(-1)
+    _check([[x], [y]], "paired_probability_of_improvement")
+    if x.shape != y.shape:
+        raise ValueError(f"paired_probability_of_improvement: X has {x.size} bases, Y {y.size}: expected the same")
+    wins = (x > y) + 0.5 * (x == y)
+    boot = wins[np.random.default_rng(seed).integers(0, x.size, size=(num_resamples, x.size))].mean(1)
+    low, high = _percentiles(boot, confidence)
+    return Estimate(float(wins.mean()), low, high, int(x.size), int(x.size))
+
+
+def sign_flip_size(n: int, alpha: float) -> float:
+    """The exact test's false-positive rate at alpha for continuous symmetric differences (no ties): its two-sided p
+    is uniform on {2/2^n, 4/2^n, ..., 1}, so P(p < alpha) is the largest such value below alpha (0 for n <= 5)."""
+    step = 2.0 ** (1 - n)
+    return step * (np.ceil(alpha / step) - 1)
+
+
+def synthetic_sign_flip(experiments: int = 10_000, alpha: float = 0.05) -> list[dict]:
+    """Rejection rates at alpha (two-sided) of the sign-flip test and of the t-test over bases on simulated
+    experiments with a known answer: per-base differences d_i = shift + noise, noise symmetric about 0 (normal,
+    or Student t with 2 degrees of freedom: heavy tails), n bases. shift 0: the false-positive rate; > 0: the power."""
+    from scipy.stats import ttest_1samp
+
+    rows = []
+    for n in (5, 6, 8, 12):
+        for noise in ("normal", "t2"):
+            for shift in (0.0, 1.0):
+                rng = np.random.default_rng([n, len(noise), int(10 * shift)])
+                e = rng.normal(size=(experiments, n)) if noise == "normal" else rng.standard_t(2, (experiments, n))
+                d = shift + e
+                flip = np.mean([sign_flip_test(row).p_two_sided < alpha for row in d])
+                t = np.mean(ttest_1samp(d, 0.0, axis=1).pvalue < alpha)
+                rows.append({"n": n, "noise": noise, "shift": shift, "sign_flip": float(flip), "t": float(t),
+                             "min_p": sign_flip_min_p(n), "size": float(sign_flip_size(n, alpha))})
+    return rows
+
+
+def print_sign_flip_table(rows: list[dict]) -> None:
+    print(f"{'bases':>5s} {'noise':>6s} {'shift':>5s} {'min p':>7s} {'exact size':>10s} {'sign-flip':>9s} "
+          f"{'t-test':>6s}")
+    for r in rows:
+        print(f"{r['n']:5d} {r['noise']:>6s} {r['shift']:5.1f} {r['min_p']:7.4f} {r['size']:10.4f} "
+              f"{r['sign_flip']:9.3f} {r['t']:6.3f}")
+
+
 def synthetic_coverage(repeats: int = 400, resamples: int = 400) -> list[dict]:
     """Monte Carlo coverage of the 95% CI of the mean (true mean 0) on runs that share their games:
     score[r, g] = run_sd * N(0,1)_r + game_sd * N(0,1)_g + noise_sd * N(0,1)_rg, 200 games."""
@@ -265,9 +433,20 @@ def synthetic_coverage(repeats: int = 400, resamples: int = 400) -> list[dict]:
 
 
 if __name__ == "__main__":
-    print("coverage of the 95% CI of the mean, runs sharing 200 games (score = run + game + noise effects)")
-    print(f"{'runs':>4s} {'run sd':>6s} {'game sd':>7s} {'noise sd':>8s} {'shared':>7s} {'indep.':>7s} "
-          f"{'t (runs)':>8s}")
-    for row in synthetic_coverage():
-        print(f"{row['runs']:4d} {row['run_sd']:6.2f} {row['game_sd']:7.2f} {row['noise_sd']:8.2f} "
-              f"{row['shared']:7.3f} {row['independent']:7.3f} {row['t']:8.3f}")
+    import sys
+
+    which = sys.argv[1] if len(sys.argv) > 1 else "all"
+    if which not in ("all", "coverage", "sign-flip"):
+        raise SystemExit(f"error: python stats.py [coverage | sign-flip], got {which!r}")
+    if which in ("all", "sign-flip"):
+        print("sign-flip test over bases, alpha 0.05 two-sided: rejection rate of 10,000 simulated experiments "
+              "(d_i = shift + symmetric noise of scale 1; shift 0: false positives, > 0: power; exact size: the "
+              "test's false-positive rate in theory; Monte Carlo sd about 0.002)")
+        print_sign_flip_table(synthetic_sign_flip())
+    if which in ("all", "coverage"):
+        print("coverage of the 95% CI of the mean, runs sharing 200 games (score = run + game + noise effects)")
+        print(f"{'runs':>4s} {'run sd':>6s} {'game sd':>7s} {'noise sd':>8s} {'shared':>7s} {'indep.':>7s} "
+              f"{'t (runs)':>8s}")
+        for row in synthetic_coverage():
+            print(f"{row['runs']:4d} {row['run_sd']:6.2f} {row['game_sd']:7.2f} {row['noise_sd']:8.2f} "
+                  f"{row['shared']:7.3f} {row['independent']:7.3f} {row['t']:8.3f}")

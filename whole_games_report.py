@@ -33,9 +33,15 @@ WHOLE_GAME_AGENTS = {
     "memento_pnn_learned": "Memento-PNN, the column picked by the learned probe on the columns' features",
     "fresh_memento_score": "the score selector over the base checkpoint's column and a fresh network (no laterals) "
                            "trained on the same Memento env for the same budget: what the laterals buy",
+    "fresh_memento_wide_score": "the same with the fresh network widened to Memento-PNN's trainable weights (its "
+                                "last hidden layer): what width alone buys",
+    "random_column_pnn_score": "Memento-PNN over an untrained column: the base's column until the switch, then a new "
+                               "column trained reading the base column at its initialisation: the gap to "
+                               "memento_pnn_score is what the base's learned features transfer",
 }
 IMPROVEMENT_PAIRS = (("memento_pnn_score", "base_final"), ("memento_pnn_score", "memento_score"),
-                     ("memento_pnn_score", "pnn_normal"), ("memento_pnn_score", "fresh_memento_score"))
+                     ("memento_pnn_score", "pnn_normal"), ("memento_pnn_score", "fresh_memento_score"),
+                     ("memento_pnn_score", "fresh_memento_wide_score"), ("memento_pnn_score", "random_column_pnn_score"))
 
 
 def game_name(env_id: str) -> str:

@@ -97,16 +97,19 @@ def same_file(fa: Path, fb: Path) -> bool:
         return records(fa) == records(fb)
     if fa.suffix == ".json":
         ja, jb = json.loads(fa.read_text()), json.loads(fb.read_text())
-        if fa.name.startswith("whole_games"):  # the scores and column shares
+        if fa.name.startswith("whole_games"):  # the scores and column shares of A's agents (B may add agents)
             return ({n: (v["seeds"], v.get("column_shares")) for n, v in ja["agents"].items()}
-                    == {n: (v["seeds"], v.get("column_shares")) for n, v in jb["agents"].items()})
-        if fa.name == "args.json":  # the wandb group is the folder's name
+                    == {n: (v["seeds"], v.get("column_shares")) for n, v in jb["agents"].items() if n in ja["agents"]})
+        if fa.name == "args.json":  # the wandb group is the folder's name; B's new flags are listed, not compared
             ja.pop("wandb_group", None), jb.pop("wandb_group", None)
+            NEW_FLAGS.update(f"{k}={jb[k]!r}" for k in set(jb) - set(ja))
+            jb = {k: v for k, v in jb.items() if k in ja}
         return strip_paths(ja) == strip_paths(jb)
     return fa.read_bytes() == fb.read_bytes()
 
 
 A, B = outs
+NEW_FLAGS: set[str] = set()  # trainer flags that only B has (their values in B's runs)
 skip = lambda f: not f.is_file() or f.name == "pipeline.json" or "logs" in f.parts or "wandb" in f.parts  # noqa: E731
 compared = [f for f in sorted(A.rglob("*")) if not skip(f)]
 bad = 0
@@ -118,4 +121,6 @@ for fa in compared:
 extra = [f.relative_to(B) for f in B.rglob("*") if not skip(f) and not (A / f.relative_to(B)).exists()]
 for e in extra:
     print(f"only in B: {e}")
+if NEW_FLAGS:
+    print(f"flags only in B's args.json (not compared): {', '.join(sorted(NEW_FLAGS))}")
 print(f"\n{len(compared)} files compared, {bad} differ, {len(extra)} only in B")

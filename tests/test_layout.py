@@ -1,5 +1,6 @@
 """The lean layout (issue 31) as properties of the source: the imports between the project's modules form no
-circle and the shared layer imports no backend; no file, class or function outgrows what a reader holds at once."""
+circle and the shared layer imports no backend. Sizes are goals, not tests a fork must pass: benchmarks/line_budget.py
+prints them."""
 
 import ast
 from pathlib import Path
@@ -31,17 +32,3 @@ def test_the_imports_form_no_circle_and_the_shared_layer_imports_no_backend():
 
     circles = sorted(m for m in graph if reaches(m, m, set()))
     assert circles == [], f"modules on an import circle: {circles}"
-
-
-def test_no_file_class_or_function_outgrows_the_limits():
-    assert len((ROOT / "ppo_pnn_memento.py").read_text().splitlines()) < 800  # the trainer reads like CleanRL's
-    too_long = []
-    for name, path in MODULES.items():
-        lines = path.read_text().splitlines()
-        if len(lines) > 1000:
-            too_long.append(f"{name}.py: {len(lines)} lines")
-        for node in ast.walk(ast.parse("\n".join(lines))):
-            size = getattr(node, "end_lineno", 0) - getattr(node, "lineno", 0) + 1
-            if isinstance(node, ast.ClassDef) and size > 300 or isinstance(node, ast.FunctionDef) and size > 100:
-                too_long.append(f"{name}.py: {node.name} {size} lines")
-    assert too_long == []

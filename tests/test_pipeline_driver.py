@@ -27,6 +27,8 @@ EVAL_ARGS = "--num-envs 2 --allow-large-epsilon --epsilon 0.5"
 def pipeline_argv(out: Path, *extra: str) -> list[str]:
     return [sys.executable, str(ROOT / "pipeline.py"), "--env-id", GAME, "--contexts", "3", "--base-seeds", "1", "2",
             "--seeds", "1", "--baselines", "--base-timesteps", "256", "--context-timesteps", "256",
+            # the four controls of K = 3 (the two of issue 39 have tests/test_controls.py): the suite's time
+            "--controls", "memento", "base_final", "pnn_normal", "fresh_memento",
             "--eval-episodes", "4", "--select-episodes", "2", "--whole-games", "3", "--parallel", "2",
             "--out", str(out), f"--train-args={TRAIN_ARGS}",
             "--probe-args=--episodes-per-context 4 --max-steps-per-episode 20 --epochs 50 --num-envs 2",
@@ -239,9 +241,9 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
     assert result.returncode == 0, result.stderr
     assert not out.exists()  # nothing written
     commands = parse_dry_run(result.stdout)
-    # base seeds, selections, c1_eval, 2 contexts x (5 agents x 2 seeds + eval), whole games: 1 + 2 x 10 of
-    # context 2 and 2 x 8 of context 3
-    assert len(commands) == 2 + 2 + 1 + 2 * (5 * 2 + 1) + 1 + 2 * 10 + 2 * 8
+    # base seeds, selections, c1_eval, context 2 (7 agents x 2 seeds + eval), context 3 (6 x 2 + eval: no
+    # random_column_pnn), whole games: 1 + 2 x 14 of context 2 and 2 x 10 of context 3
+    assert len(commands) == 2 + 2 + 1 + (7 * 2 + 1) + (6 * 2 + 1) + 1 + 2 * 14 + 2 * 10
     assert {cwd for cwd, _ in commands.values()} == {str(out)}
     assert "assume the first seed" in result.stdout
 
@@ -268,7 +270,8 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
                 assert ("c3_" in f["--checkpoint"]) and f.get("--column") in (None, "3")
             if name.startswith("stack_c3_"):
                 tops = cmd[cmd.index("--stack") + 2:cmd.index("--output")]
-                top = "memento" if "_memento_score_" in name and "fresh" not in name else "fresh_memento"
+                top = ("memento" if "_memento_score_" in name and "fresh" not in name else "fresh_memento_wide"
+                       if "_wide_" in name else "fresh_memento")
                 assert tops == [f"runs/c{j}_{top}_s{name[-1]}/latest.pt" for j in (2, 3)], cmd
             continue
         if "_eval" in name:
@@ -287,8 +290,13 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
             assert f["--total-timesteps"] == "5000" and f["--stop-on-plateau"] is True and "--init-checkpoint" not in f
             continue
         assert f["--total-timesteps"] == "7000" and "--stop-on-plateau" not in f
-        if agent == "fresh_memento":  # the no-laterals control: the same buffer, no checkpoint
+        if agent in ("fresh_memento", "fresh_memento_wide"):  # the no-laterals controls: the same buffer, no checkpoint
             assert "--init-checkpoint" not in f and f["--memento-buffer"] == f"buffers/c{k - 1}_buffer.npz"
+            assert f.get("--capacity-of-column") == (str(k) if agent == "fresh_memento_wide" else None)
+            continue
+        if agent == "random_column_pnn":  # Memento-PNN's inputs, over the base column at its initialisation
+            assert k == 2 and f["--init-checkpoint"] == "runs/c1_base_s3/best.pt"
+            assert f["--memento-buffer"] == "buffers/c1_buffer.npz" and f["--untrained-earlier-columns"] is True
             continue
         assert f["--init-checkpoint"] == ("runs/c1_base_s3/best.pt" if k == 2 else "runs/c2_memento_pnn_s1/latest.pt"
                                           if agent == "memento_pnn" else f"runs/c2_{agent}_s{f['--seed']}/latest.pt")
@@ -304,7 +312,8 @@ def test_whole_games_json_holds_every_agent_on_disjoint_seeds_with_the_code(inte
 
     out, record = interrupted_then_finished["out"], interrupted_then_finished["after_second"]
     data = json.loads((out / "whole_games.json").read_text())
-    assert list(data["agents"]) == list(pipeline_plan.WHOLE_GAME_AGENTS)
+    new_controls = ("fresh_memento_wide_score", "random_column_pnn_score")  # not in this pipeline's --controls
+    assert list(data["agents"]) == [a for a in pipeline_plan.WHOLE_GAME_AGENTS if a not in new_controls]
     assert data["eval_seed"] == 1000 and 1000 not in data["buffer_seeds"] + data["probe_game_seeds"]
     assert data["eval_seed"] != data["select_seed"]
     for agent, entry in data["agents"].items():
@@ -320,7 +329,7 @@ def test_whole_games_json_holds_every_agent_on_disjoint_seeds_with_the_code(inte
     data3 = json.loads((out / "whole_games_c3.json").read_text())
     assert data3["context"] == 3 and data3["eval_seed"] == 1000
     assert list(data3["agents"]) == [a for a in pipeline_plan.WHOLE_GAME_AGENTS
-                                     if a not in ("base_checkpoint", "memento_pnn_learned")]
+                                     if a not in ("base_checkpoint", "memento_pnn_learned", *new_controls)]
     for agent in ("memento_score", "fresh_memento_score", "memento_pnn_score"):
         stage = record["stages"][f"wg_c3_{agent}_s1"]
         prov = MementoBuffer.load(out / f"whole_games/c3_{agent}_s1.npz").metadata["provenance"]

@@ -280,7 +280,7 @@ def test_slurm_dry_run_shows_each_jobs_resources_and_command(tmp_path):
     names = [line[5:line.index("]")] for line in commands]
     plans = {m[1]: (m[2], m[3]) for m in re.finditer(r"^    \[(\S+)\] slurm (\w+) job: .*; sbatch (.*)$", stdout,
                                                        re.M)}
-    assert set(plans) == set(names) and len(names) == 2 + 2 + 1 + 5 + 1 + 1 + 10
+    assert set(plans) == set(names) and len(names) == 2 + 2 + 1 + 7 + 1 + 1 + 14
     for name, (kind, sbatch_flags) in plans.items():
         sbatch_flags = sbatch_flags.split()
         assert f"--job-name={sweep.game_folder(GAME)}:{name}" in sbatch_flags and "--signal=TERM@300" in sbatch_flags

@@ -244,7 +244,7 @@ def test_layer_padding_equals_zero_pad_then_conv(pad, stride, kernel):
     # PNNBlock.layer (a symmetric pad done by the conv itself, an asymmetric one moved into the kernel): bitwise
     # equal to the thesis's ZeroPad2d + Conv2d on CPU
     torch.manual_seed(6)
-    block = PNNBlock(lambda: torch.nn.Conv2d(8, 16, kernel, stride), lambda: torch.nn.Conv2d(8, 8, 1), 0, True,
+    block = PNNBlock(lambda: torch.nn.Conv2d(8, 16, kernel, stride), [], True,
                      0.01, 1.0, pad)
     x = torch.relu(torch.randn(5, 8, 21, 21)).contiguous(memory_format=torch.channels_last)
     with torch.no_grad():
@@ -259,7 +259,7 @@ def test_whole_input_kernel_equals_zero_pad_then_conv(in_hw, pad, kernel):
     # the kernel that covers its whole input (MinAtar's fully connected 8x8, Atari conv3 11x11) is computed as a
     # matrix product: the same output and gradients as ZeroPad2d + Conv2d, up to float summation order
     torch.manual_seed(7)
-    block = PNNBlock(lambda: torch.nn.Conv2d(16, 32, kernel, 1), lambda: torch.nn.Conv2d(16, 16, 1), 0, True,
+    block = PNNBlock(lambda: torch.nn.Conv2d(16, 32, kernel, 1), [], True,
                      0.01, 1.0, pad)
     x = torch.relu(torch.randn(6, 16, in_hw, in_hw)).contiguous(memory_format=torch.channels_last).requires_grad_()
     fast = block.layer(block.W.weight, block.W.bias, x)

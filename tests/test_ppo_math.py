@@ -107,8 +107,9 @@ def test_plateau_check_compares_two_adjacent_windows_by_welchs_upper_bound():
     # too few games in a window: the check does not count (passed None), and it breaks a run of passes
     assert plateau_check(steps, scores, 30, 10, min_games=11, min_improvement=0.2).passed is None
     passed, not_counted = {"passed": True}, {"passed": None}
-    assert plateau_reached([passed, passed]) and not plateau_reached([passed, not_counted, passed])
-    assert not plateau_reached([passed])
+    assert plateau_reached([passed, passed], "adjacent") and not plateau_reached([passed, not_counted, passed],
+                                                                                 "adjacent")
+    assert not plateau_reached([passed], "adjacent")
     # a mean score near 0 is compared with 1 point: +0.01 points is +1%, not +100%
     near_zero = plateau_check([1, 2, 3, 4], [0.01, 0.01, 0.02, 0.02], 4, 2, 2, 0.05)
     assert near_zero.improvement == pytest.approx(0.01) and near_zero.passed is True

@@ -251,7 +251,7 @@ def test_help_shows_the_sections_the_description_and_what_differs_from_cleanrl()
     headings = ["run options", "stage options", "ppo options", "checkpoints options"]
     assert all(h in out for h in headings)
     assert [out.index(h) for h in headings] == sorted(out.index(h) for h in headings)
-    assert "One script, six modes" in out.split(headings[0])[0]  # the docstring is the description
+    assert "One script, eight modes" in out.split(headings[0])[0]  # the docstring is the description
     assert "{None}" not in out and "(default: None)" not in out  # no None types or defaults shown for unset flags
     assert out.count("(default: {env_id}__{exp_name}__{seed}__{unix time}") == 1
     section_of = {h: out.split(h)[1].split("options ─")[0] for h in headings}

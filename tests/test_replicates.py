@@ -1,7 +1,8 @@
 """Bases as replicates (pipeline.py --replicates) on a real MinAtar game with tiny budgets: one pipeline per base
 seed, each with its own selection and buffer, compared agents (the no-laterals control included) at a budget that
 is a multiple of the base checkpoint's steps, the same whole games for every agent and replicate; a base without a
-plateau left out (exit 3); replicates.py's paired tables from those files."""
+plateau left out (exit 3); replicates.py's paired tables from those files, its verdicts from the Holm-adjusted
+sign-flip test over bases, a pre-registration's families, and a redraw of a committed folder that loses nothing."""
 
 import json
 import subprocess
@@ -90,7 +91,8 @@ def test_the_report_pairs_the_same_games_across_agents_and_replicates(sweep):
     x = np.array([result["agents"]["memento_pnn_score"]["replicate_means"]])
     y = np.array([result["agents"]["base_final"]["replicate_means"]])
     assert pair["difference"][0] == pytest.approx(float((x - y).mean()))
-    assert pair["verdict"] in ("higher", "lower", "not distinguishable")
+    assert pair["verdict"] == "not testable with 2 bases" and pair["p_holm"] == 1.0  # 2 bases: p >= 0.5
+    assert pair["sign_flip"]["n"] == 2 and pair["family"] == "all"
     md = (out / "replicates.md").read_text()
     assert "| 1 | done | 192 |" in md and "1.50x" in md and "fresh_memento_score" in md
     assert (out / "replicates.png").stat().st_size > 10_000
@@ -132,7 +134,9 @@ def test_context_3_pairs_memento_pnn_with_its_one_column_fewer_self_on_the_same_
     result = json.loads((out / "replicates_c3.json").read_text())
     assert result["context"] == 3 and {"memento_pnn_score_c2", "base_checkpoint"} <= set(result["agents"])
     pair = result["pairs"]["memento_pnn_score_minus_memento_pnn_score_c2"]
-    assert pair["difference"] == pytest.approx([1.0, 1.0, 1.0]) and pair["verdict"] == "higher"
+    assert pair["difference"] == pytest.approx([1.0, 1.0, 1.0]) and pair["interval_verdict"] == "higher"
+    # +1 on both bases, but 2 bases give a sign-flip p of at least 2^(1-2) = 0.5: no verdict from the test
+    assert pair["sign_flip"]["p_two_sided"] == 0.5 and pair["verdict"] == "not testable with 2 bases"
     assert result["agents"]["memento_pnn_score_c2"]["replicate_means"] == pytest.approx(
         json.loads((sweep[0] / "replicates.json").read_text())["agents"]["memento_pnn_score"]["replicate_means"])
     assert "context 3 (3 PNN columns)" in (out / "replicates_c3.md").read_text()
@@ -142,3 +146,140 @@ def test_context_3_pairs_memento_pnn_with_its_one_column_fewer_self_on_the_same_
     bad = subprocess.run([sys.executable, str(ROOT / "replicates.py"), str(out), "--context", "3"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "field 'eval_seed' is 1000, expected 7" in bad.stderr
+
+
+def synthetic_matrices(n_bases: int, shift: float, seed: int = 0) -> dict[str, np.ndarray]:
+    """Per-base whole-game scores of the compared agents: memento_pnn_score = base_final + shift + per-base noise."""
+    import replicates
+
+    rng = np.random.default_rng(seed)
+    games = rng.normal(10.0, 3.0, size=(1, 20)) + rng.normal(0.0, 2.0, size=(n_bases, 1))
+    agents = {a: games + rng.normal(0.0, 0.1, size=(n_bases, 1)) for a in replicates.AGENTS}
+    agents["memento_pnn_score"] = agents["base_final"] + shift + rng.normal(0.0, 0.2, size=(n_bases, 1))
+    return agents
+
+
+def test_the_verdict_is_the_holm_adjusted_sign_flip_test_over_bases():
+    import replicates
+
+    table = replicates.pair_table(synthetic_matrices(12, 1.0), 200, 0)
+    assert len(table) == len(replicates.PAIRS) and {p["family_size"] for p in table.values()} == {len(table)}
+    lift = table["memento_pnn_score_minus_base_final"]
+    assert lift["sign_flip"]["p_two_sided"] == 2 / 4096 and lift["p_paired_over_bases"][0] == 1.0
+    # the smallest of 9 p-values: Holm multiplies it by 9 (the others have no shift: their p are far larger)
+    assert lift["p_holm"] == pytest.approx(9 * 2 / 4096) and lift["verdict"] == "higher"
+    assert table["memento_score_minus_base_final"]["verdict"] == "not distinguishable"
+    down = replicates.pair_table({k: -v for k, v in synthetic_matrices(12, 1.0).items()}, 200, 0)
+    assert down["memento_pnn_score_minus_base_final"]["verdict"] == "lower"
+    # 8 bases: p = 2/256 alone is below 0.05, but in a family of 9 Holm's smallest is 9 x 2/256 = 0.07: untestable
+    eight = replicates.pair_table(synthetic_matrices(8, 1.0), 200, 0)["memento_pnn_score_minus_base_final"]
+    assert eight["sign_flip"]["p_two_sided"] == 2 / 256 and eight["p_holm"] == pytest.approx(9 * 2 / 256)
+    assert eight["verdict"] == "not testable with 8 bases in a family of 9 (Holm)"
+    # 5 bases: the smallest p is 0.0625, never below 0.05, whatever the shift; with 1 base no verdict, no t-interval
+    five = replicates.pair_table(synthetic_matrices(5, 5.0), 200, 0)["memento_pnn_score_minus_base_final"]
+    assert five["sign_flip"]["p_two_sided"] == 0.0625 and five["verdict"] == "not testable with 5 bases"
+    assert five["interval_verdict"] == "higher"
+    one = replicates.pair_table(synthetic_matrices(1, 5.0), 200, 0)["memento_pnn_score_minus_base_final"]
+    assert one["verdict"] == "no verdict over 1 base" and one["t_interval"] is None
+    assert one["interval_verdict"].startswith("—")
+    # an agent that the replicates lack drops its contrasts, nothing else
+    some = {k: v for k, v in synthetic_matrices(8, 1.0).items() if k != "random_column_pnn_score"}
+    assert "memento_pnn_score_minus_random_column_pnn_score" not in replicates.pair_table(some, 100, 0)
+
+
+def committed_copy(tmp_path: Path, game: str) -> Path:
+    import shutil
+
+    folder = tmp_path / game
+    shutil.copytree(ROOT / "results" / "minatar" / game / "replicates", folder)
+    return folder
+
+
+def same_numbers(old, new, path=""):
+    """Every value of the committed report is in the redraw, equal (new keys may be added; the verdict's rule is
+    new, the earlier one is kept as interval_verdict)."""
+    if isinstance(old, dict):
+        for k, v in old.items():
+            assert k in new, f"{path}/{k} lost"
+            if k == "verdict" and "interval_verdict" not in old:  # drawn before the sign-flip verdict
+                assert new["interval_verdict"] == v, path
+            elif k == "commits":  # the commits of every done stage: K = 3's stages were added after
+                assert set(v) <= set(new[k]), path
+            else:
+                same_numbers(v, new[k], f"{path}/{k}")
+    elif isinstance(old, list):
+        assert len(old) == len(new), path
+        for i, (a, b) in enumerate(zip(old, new)):
+            same_numbers(a, b, f"{path}[{i}]")
+    else:
+        assert old == new, (path, old, new)
+
+
+@pytest.mark.parametrize("context", [2, 3])
+def test_a_redraw_of_a_committed_folder_keeps_everything(tmp_path, context):
+    """Committed results have no run folders: the redraw keeps the curves it cannot recompute, every number, and
+    reports without the agents those replicates lack."""
+    folder = committed_copy(tmp_path, "breakout")
+    stem = "replicates" if context == 2 else "replicates_c3"
+    committed = json.loads((folder / f"{stem}.json").read_text())
+    run = subprocess.run([sys.executable, str(ROOT / "replicates.py"), str(folder), "--context", str(context)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    redrawn = json.loads((folder / f"{stem}.json").read_text())
+    same_numbers(committed, redrawn)
+    assert redrawn["curves"] == committed["curves"] and all((folder / c).is_file() for c in redrawn["curves"])
+    assert "fresh_memento_wide_score" not in redrawn["agents"] and "random_column_pnn_score" not in redrawn["agents"]
+    md = (folder / f"{stem}.md").read_text()
+    assert "fresh_memento_wide_score" not in md and "| — | — |" not in md.split("## Paired differences")[1]
+    assert "not testable with 5 bases" in md and "IQM over runs" in md
+    if context == 2:  # into another folder: the curves are copied there
+        other = tmp_path / "redraw"
+        run = subprocess.run([sys.executable, str(ROOT / "replicates.py"), str(folder), "--out", str(other)],
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr[-2000:]
+        assert json.loads((other / "replicates.json").read_text())["curves"] == committed["curves"]
+        assert all((other / c).read_text() == (folder / c).read_text() for c in committed["curves"])
+
+
+def test_a_preregistration_reports_its_primary_contrasts_first_and_every_departure(tmp_path):
+    from test_preregistration import write
+
+    folder = committed_copy(tmp_path, "seaquest")
+    args = json.loads((folder / "base_s2" / "pipeline.json").read_text())["args"]
+    design = {k: args[k] for k in ("env_id", "contexts", "base_timesteps", "context_budget_multiple", "baselines",
+                                   "train_args", "context_train_args", "eval_args", "eval_episodes",
+                                   "select_episodes", "whole_games", "whole_game_seed")}
+    plan = write(tmp_path / "plan.toml", design=design,
+                 seeds={"base_seeds": [1, 2, 3, 4, 5, 6], "plateaued_bases_needed": 3, "max_bases_tried": 6},
+                 analysis={"agents": ["base_final", "fresh_memento_score", "pnn_normal", "memento_pnn_score",
+                                      "fresh_memento_wide_score"],
+                           "primary": [["memento_pnn_score", "fresh_memento_score"],
+                                       ["memento_pnn_score", "fresh_memento_wide_score"]],
+                           "secondary": [["memento_pnn_score", "base_final"], ["memento_pnn_score", "pnn_normal"]]})
+    run = subprocess.run([sys.executable, str(ROOT / "replicates.py"), str(folder), "--preregistration", str(plan),
+                          "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    result = json.loads((tmp_path / "out" / "replicates.json").read_text())
+    pairs = list(result["pairs"].values())
+    assert [p["family"] for p in pairs] == ["primary", "secondary", "secondary", *["exploratory"] * 4]
+    primary = pairs[0]
+    assert primary["y"] == "fresh_memento_score" and primary["family_size"] == 1
+    assert primary["p_holm"] == primary["sign_flip"]["p_two_sided"] == 0.0625  # Holm over the primary family only
+    secondary = stats_holm([p["sign_flip"]["p_two_sided"] for p in pairs[1:3]])
+    assert [p["p_holm"] for p in pairs[1:3]] == pytest.approx(secondary)
+    assert result["departures"][0].startswith("replicates_sweep.json records no pre-registration")
+    assert any(d.startswith("seed 5 was run after the stopping rule had stopped the sweep (rule met: 3 bases")
+               for d in result["departures"])
+    assert any(d.startswith("primary contrast memento_pnn_score − fresh_memento_wide_score is not reported")
+               for d in result["departures"])
+    assert any(d.startswith("base_s2/pipeline.json records no pre-registration") for d in result["departures"])
+    md = (tmp_path / "out" / "replicates.md").read_text()
+    assert md.index("### Primary contrasts (pre-registered): Holm over 1") < md.index("### Secondary contrasts") < \
+        md.index("### Exploratory contrasts (not pre-registered): Holm over 4") < md.index("## Departures")
+    assert f"sha256 {result['preregistration']['sha256'][:12]}" in md
+
+
+def stats_holm(p):
+    import stats
+
+    return stats.holm(p)

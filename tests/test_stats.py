@@ -1,5 +1,7 @@
 """stats.py: IQM as scipy's trim_mean, the stratified bootstrap CI's coverage of a known mean (Monte Carlo), the
-probability of improvement (ties 1/2), std ddof 1 and None for one value."""
+probability of improvement (ties 1/2), std ddof 1 and None for one value; over bases: the exact sign-flip test's p on
+known cases (and against brute force and scipy's permutation test), its false-positive rate, Holm on a hand-computed
+family, the IQM over runs and the paired P(X > Y)."""
 
 import numpy as np
 import pytest
@@ -144,3 +146,89 @@ def test_shared_probability_of_improvement_pairs_games():
     e = stats.probability_of_improvement(list(y + 1.0), list(y), 300, shared_games=True)
     assert e.value == pytest.approx(stats.prob_greater((y + 1).ravel(), y.ravel()))
     assert e.ci_high - e.ci_low < 0.2
+
+
+# ----- over bases: the sign-flip test, Holm, the IQM over runs, paired P(X > Y) -----------------------------------
+def test_sign_flip_exact_p_of_small_cases():
+    # all 5 bases positive: only the identity and its mirror reach |mean|: 2 / 32 two-sided, 1 / 32 one-sided
+    e = stats.sign_flip_test([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert (e.p_two_sided, e.p_greater, e.p_less, e.n, e.flips, e.exact) == (2 / 32, 1 / 32, 1.0, 5, 32, True)
+    assert e.mean == pytest.approx(3.0)
+    assert stats.sign_flip_p_value([0.5, 0.5, 0.5]) == pytest.approx(0.25)  # n = 3, one sign: 2 / 8
+    assert stats.sign_flip_p_value(-np.arange(1.0, 9.0)) == pytest.approx(2 / 256)  # n = 8
+    assert stats.sign_flip_min_p(5) == 0.0625 and stats.sign_flip_min_p(8) == 2 / 256
+    # [3, -1, -1]: sums over the 8 sign patterns are +-5, +-3 (twice), +-1: |sum| >= 1 for all 8
+    assert stats.sign_flip_p_value([3.0, -1.0, -1.0]) == 1.0
+    # [4, 1, 1, 1]: sums 7, 5 (x3), 3 (x3), 1, and mirrored: |sum| >= 7 twice of 16; one-sided 1 of 16
+    e = stats.sign_flip_test([4.0, 1.0, 1.0, 1.0])
+    assert (e.p_two_sided, e.p_greater) == (2 / 16, 1 / 16)
+    # ties with the observed |mean| count, also after rounding: [0.1, 0.2, 0.3] and 0.1 + 0.2 - 0.3 ~ 0
+    assert stats.sign_flip_test([0.1, 0.2, -0.3]).p_two_sided == 1.0
+    assert stats.sign_flip_test([0.0, 0.0]).p_two_sided == 1.0  # no difference at all
+
+
+def test_sign_flip_brute_force_and_monte_carlo():
+    rng = np.random.default_rng(5)
+    d = rng.normal(0.3, 1.0, size=9)
+    signs = np.array(np.meshgrid(*[[1.0, -1.0]] * 9)).reshape(9, -1).T  # all 512 patterns
+    means = (signs * d).mean(1)
+    brute = np.mean(np.abs(means) >= abs(d.mean()) - 1e-12)
+    assert stats.sign_flip_p_value(d) == pytest.approx(brute)
+    assert stats.sign_flip_test(d).p_greater == pytest.approx(np.mean(means >= d.mean() - 1e-12))
+    # above 20 bases: a seeded Monte Carlo that counts the identity, close to the exact p of the same kind of data
+    big = rng.normal(0.4, 1.0, size=25)
+    mc = stats.sign_flip_test(big, seed=1, monte_carlo_flips=50_000)
+    assert not mc.exact and mc.flips == 50_001 and mc.p_two_sided >= 1 / 50_001
+    assert mc == stats.sign_flip_test(big, seed=1, monte_carlo_flips=50_000)  # reproducible
+    from scipy.stats import permutation_test
+
+    ref = permutation_test((big,), np.mean, permutation_type="samples", n_resamples=50_000, random_state=2).pvalue
+    assert abs(mc.p_two_sided - ref) < 0.01, (mc.p_two_sided, ref)
+    with pytest.raises(ValueError, match="at least one finite"):
+        stats.sign_flip_test([])
+
+
+def test_sign_flip_false_positive_rate_stays_at_its_exact_size():
+    rng = np.random.default_rng(9)
+    for n in (5, 8):
+        p = np.array([stats.sign_flip_p_value(row) for row in rng.standard_t(3, size=(1500, n))])
+        rate = np.mean(p < 0.05)
+        assert rate <= stats.sign_flip_size(n, 0.05) + 0.015, (n, rate)  # 0 for n = 5, 6/128 for n = 8
+    assert stats.sign_flip_size(5, 0.05) == 0.0 and stats.sign_flip_size(8, 0.05) == pytest.approx(6 / 128)
+
+
+def test_holm_against_a_hand_computed_example():
+    # sorted 0.01, 0.02, 0.03, 0.04 (m = 4): x4, x3, x2, x1 -> 0.04, 0.06, 0.06, 0.04 -> monotone 0.04, 0.06, 0.06,
+    # 0.06; given in another order, the adjusted values follow their p-values
+    p = [0.03, 0.01, 0.04, 0.02]
+    assert stats.holm(p) == pytest.approx([0.06, 0.04, 0.06, 0.06])
+    assert stats.holm([0.5, 0.4]) == pytest.approx([0.8, 0.8])  # 0.4 x 2 = 0.8; 0.5 x 1 < 0.8: raised to 0.8
+    assert stats.holm([0.9, 0.6, 0.7]) == pytest.approx([1.0, 1.0, 1.0])  # capped at 1
+    assert stats.holm([0.2]) == pytest.approx([0.2]) and stats.holm([]).size == 0
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        stats.holm([0.1, 1.5])
+
+
+def test_iqm_over_runs_is_the_iqm_of_the_run_means():
+    # 5 run means: int(0.25 * 5) = 1 cut at each end, the mean of the middle three; the pooled games' IQM differs
+    means = [1.0, 2.0, 3.0, 4.0, 100.0]
+    e = stats.run_iqm(means, 500)
+    assert e.value == pytest.approx(3.0) and (e.n_runs, e.n_games) == (5, 5)
+    assert 1.0 <= e.ci_low <= e.value <= e.ci_high <= 100.0
+    flat = stats.run_iqm([2.0] * 4, 100)
+    assert (flat.value, flat.ci_low, flat.ci_high) == (2.0, 2.0, 2.0)
+    assert stats.run_iqm(list(range(8)), 100).value == pytest.approx(3.5)  # cuts 2 at each end: mean of 2..5
+
+
+def test_paired_probability_of_improvement_over_bases():
+    x, y = [5.0, 1.0, 3.0, 2.0], [4.0, 2.0, 3.0, 0.0]  # X wins bases 1 and 4, loses 2, ties 3: (2 + 0.5) / 4
+    e = stats.paired_probability_of_improvement(x, y, 1000)
+    assert e.value == pytest.approx(0.625) and 0.0 <= e.ci_low <= e.value <= e.ci_high <= 1.0
+    # paired, not pooled: X is above Y on every base, though bases differ far more than X and Y do (rliable's
+    # unpaired run-level P(X > Y) is 6/9 here)
+    x, y = [1.0, 11.0, 21.0], [0.5, 10.5, 20.5]
+    e = stats.paired_probability_of_improvement(x, y, 300)
+    assert (e.value, e.ci_low, e.ci_high) == (1.0, 1.0, 1.0)
+    assert stats.run_probability_of_improvement(x, y, 300).value == pytest.approx(6 / 9)
+    with pytest.raises(ValueError, match="the same"):
+        stats.paired_probability_of_improvement([1.0, 2.0], [1.0])

@@ -25,9 +25,12 @@ whole held-out episodes) beside a shuffled-label control trained the same way.
 from __future__ import annotations
 
 import datetime
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # waiting OpenMP threads sleep, not spin: shared cores (issue 40)
 
 import numpy as np
 import torch

@@ -82,7 +82,7 @@ from pipeline_commands import StageCommands
 from pipeline_jobs import JobRunner
 from pipeline_plan import (FORMAT_VERSION, TRAINER, Args, NoPlateauError, PipelineError, Stage, check_stage_flags,
                            code_record, default_out, files_match, load_record, now, parse_args, plan_stages,
-                           planned_steps_line, read_train_state, sha256, trainer_flags, training_finished,
+                           planned_steps_line, plateau_note, read_train_state, sha256, trainer_flags, training_finished,
                            write_json_atomic)
 
 
@@ -202,6 +202,8 @@ class Pipeline:
     # ---- dry run
     def dry(self) -> None:
         print(f"# dry run: {len(self.stages)} stages, cwd of every command = {self.out}", flush=True)
+        if plateau_note(self.args):
+            print(f"# {plateau_note(self.args)}", flush=True)
         for stage in self.stages:
             action, cmd = self.decide(stage)
             self.print_command(stage, "would skip (done)" if action == "skip" else f"would {action}", cmd)
@@ -229,6 +231,8 @@ class Pipeline:
         print(planned_steps_line(self.args, [st for st in self.stages
                                              if st.kind == "train" and self.rec(st.name)["status"] != "done"]),
               flush=True)
+        if plateau_note(self.args):
+            print(plateau_note(self.args), flush=True)
         running: dict[str, tuple[subprocess.Popen, threading.Thread, float]] = {}
         actions = self.check_done_stages()
         interrupts = []
@@ -309,7 +313,9 @@ class Pipeline:
             action, cmd = self.decide(stage)
         except NoPlateauError as e:
             actions[stage.name] = "left_out"
-            print(f"==> [{stage.name}] {e}", flush=True)
+            # the reason once; the other stages that needed the checkpoint only say that they are left out
+            said = any(a == "left_out" for n, a in actions.items() if n != stage.name)
+            print(f"==> [{stage.name}] " + ("left out (no plateau, above)" if said else str(e)), flush=True)
             self.finish_record(stage, "left_out", str(e))
             return None
         except PipelineError as e:

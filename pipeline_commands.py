@@ -41,7 +41,8 @@ class StageCommands:
                 self.p.record["selections"]["c1"] = {"rule": "no base seed plateaued (--require-plateau)",
                                                    "plateau_steps": plateaus, "left_out": left_out}
                 raise NoPlateauError(f"no base seed plateaued within --base-timesteps {self.p.args.base_timesteps:,} "
-                                     f"({', '.join(left_out)}): left out (--require-plateau)")
+                                     f"({', '.join(left_out)}): left out (--require-plateau; the rule checks every "
+                                     f"--plateau-window-steps of --train-args)")
             names = tuple(n for n in names if n not in left_out)
             best = max(names, key=lambda n: (chosen[n]["chosen_mean"], -names.index(n)))
             self.p.record["selections"]["c1"] = {

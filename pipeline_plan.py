@@ -40,7 +40,8 @@ CODE_FILES = ("pipeline.py", "ppo_pnn_memento.py", "evaluate_memento_buffer.py",
               "game_backends.py", "buffer_summary.py", "whole_games_report.py", "preregistration.py")
 # the agents of the whole-game test, in table order (report.py's names)
 WHOLE_GAME_AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "memento_pnn_score",
-                     "memento_pnn_learned", "fresh_memento_score", "fresh_memento_wide_score", "random_column_pnn_score")
+                     "memento_pnn_learned", "fresh_memento_score", "fresh_memento_wide_score",
+                     "random_column_pnn_score")
 # the whole-game agents that are a score-switched stack of the base checkpoint's column and a control's model
 STACKED_AGENTS = {"memento_score": "memento", "fresh_memento_score": "fresh_memento",
                   "fresh_memento_wide_score": "fresh_memento_wide", "random_column_pnn_score": "random_column_pnn"}
@@ -278,6 +279,29 @@ def code_record() -> dict:
             "scripts": {f: sha256(ROOT / f) for f in CODE_FILES if (ROOT / f).is_file()}}
 
 
+def plateau_note(a: Args) -> str | None:
+    """A line when --require-plateau (or --replicates) cannot be met: the plateau rule's earliest plateau, at (1 +
+    the checks in a row it needs) x --plateau-window-steps, lies past --base-timesteps (issue 43.1)."""
+    if not (a.require_plateau or a.replicates):
+        return None
+    given = given_flags(a.train_args)
+
+    def value(name: str, default: str) -> str:  # the flag's last value in --train-args (the trainer takes the last)
+        at = [i for i, w in enumerate(given[:-1]) if w == name]
+        return given[at[-1] + 1] if at else default
+    window = int(value("--plateau-window-steps", "10000000"))
+    rule = value("--plateau-rule", "patience")
+    in_a_row = 2 if rule == "adjacent" else int(value("--plateau-patience-windows", "2"))
+    earliest = (1 + in_a_row) * window
+    if earliest <= a.base_timesteps:
+        return None
+    suggested = a.base_timesteps // (2 * (1 + in_a_row))  # room for the earliest plateau twice over
+    return (f"note: no base can plateau within --base-timesteps {a.base_timesteps:,}: the plateau rule's earliest "
+            f"plateau is at {1 + in_a_row} x --plateau-window-steps {window:,} = {earliest:,} agent steps, so every "
+            f"base will be left out (--require-plateau); add --plateau-window-steps {suggested} to --train-args, or "
+            f"raise --base-timesteps")
+
+
 def planned_steps_line(a: Args, left: list[Stage]) -> str:
     """The size of what is left to train (`left`: the training stages not done), before it starts: agent steps,
     and hours at this VM's measured rates."""
@@ -287,9 +311,12 @@ def planned_steps_line(a: Args, left: list[Stage]) -> str:
                else a.context_timesteps)  # a multiple of the checkpoint's steps: at most of the base's cap
     steps = sum(a.base_timesteps if st.agent == "base" else context for st in left)
     rate = 300 if is_atari_id(a.env_id) else 6000  # column-1 SPS of one trainer here (benchmarks/README.md)
+    seconds = steps / rate
+    duration = (f"{seconds / 3600:,.1f} trainer-hours" if seconds >= 360  # "0.0 trainer-hours" says nothing
+                else f"{max(1, round(seconds / 60))} trainer-minute(s)")
     return (f"planned: at most {steps:,.0f} agent steps in {len(left)} training stage(s) left (bases stop at "
             f"their plateau); at this 2-core VM's column-1 rate (~{rate:,} SPS per trainer, 2026-12-20) about "
-            f"{steps / rate / 3600:,.1f} trainer-hours, more for later columns (Ctrl-C stops; a rerun continues)")
+            f"{duration}, more for later columns (Ctrl-C stops; a rerun continues)")
 
 
 def seeds_in_use(args: Args) -> dict[str, int]:
@@ -337,9 +364,10 @@ def check_args(args: Args) -> None:
     if args.context_budget_multiple < 0:
         raise PipelineError(f"--context-budget-multiple {args.context_budget_multiple}: expected >= 0 (0: "
                             f"--context-timesteps)")
-    if args.select_episodes < 1 or args.whole_games < 0:
-        raise PipelineError(f"--select-episodes {args.select_episodes} / --whole-games {args.whole_games}: expected "
-                            f">= 1 / >= 0")
+    for flag, value, low in (("--select-episodes", args.select_episodes, 1), ("--whole-games", args.whole_games, 0),
+                             ("--games-at-once", args.games_at_once, 0)):
+        if value < low:
+            raise PipelineError(f"{flag} {value}: expected >= {low}")
     for what, seed in seeds_in_use(args).items():
         if seed == args.whole_game_seed:
             raise PipelineError(f"--whole-game-seed {args.whole_game_seed}: is also {what}, expected a seed disjoint "

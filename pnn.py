@@ -17,8 +17,11 @@ Columns are indexed from 0 in code; command lines, logs and files number them fr
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # waiting OpenMP threads sleep, not spin: shared cores (issue 40)
 
 import torch
 import torch.nn as nn

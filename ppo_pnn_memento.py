@@ -40,6 +40,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # waiting OpenMP threads sleep, not spin: shared cores (issue 40)
+
 import numpy as np
 import torch
 import tyro
@@ -83,8 +85,9 @@ class Args:
     wandb_job_type: str | None = None
     """the wandb job type of this run (e.g. the stage: train_c1, train_c2)"""
     torch_threads: int = 0
-    """torch intra-op threads (0: torch's default, one per core: the trainer is learning-bound, its SGD uses them
-    all; the evaluator defaults to 1 because its emulators need the cores)"""
+    """torch intra-op threads (0: by network size: one for MinAtar's and an MLP's small networks, which one thread
+    runs faster than two; torch's default, one per core, for Table 4.2's Atari network; idle OpenMP threads sleep
+    instead of spinning, so a shared machine keeps its speed: benchmarks/README.md, issue 40)"""
 
     # Environment and stage inputs
     env_id: str | None = None
@@ -698,8 +701,10 @@ def train(args: Args) -> dict:
     envs = make_envs(args, stage.env_id, ranks)
     previous_threads = torch.get_num_threads()
     try:
-        if args.torch_threads > 0:
-            torch.set_num_threads(args.torch_threads)
+        # 0: one thread for the small networks (MinAtar's, an MLP's), torch's per-core default for Atari's
+        threads = args.torch_threads or (0 if is_atari_id(stage.env_id) else 1)
+        if threads > 0:
+            torch.set_num_threads(threads)
         run = start_run(stage, ranks, device, envs)
         state = run.state
         rollout = new_rollout(args, run.num_envs, envs.single_observation_space.shape,

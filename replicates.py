@@ -73,19 +73,22 @@ CURVE_POINTS = 50
 class Args:
     folder: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="FOLDER")]
     """a replicate sweep's folder (pipeline.py --replicates --out FOLDER)"""
-    out: str | None = None
-    """where to write the report (default: FOLDER)"""
+    out: Annotated[str | None, tyro.conf.arg(metavar="FOLDER",
+                                             help_behavior_hint="(default: the sweep's FOLDER)")] = None
+    """where to write the report"""
     bootstrap_resamples: int = stats.NUM_RESAMPLES
     """resamples of every bootstrap CI"""
     bootstrap_seed: int = stats.BOOTSTRAP_SEED
     """seed of the bootstrap"""
     context: int = 2
     """the context whose agents to compare (pipeline.py --contexts K >= this): 2 = Table 4.4, 3 = Table 4.5"""
-    preregistration: str | None = None
+    preregistration: Annotated[str | None, tyro.conf.arg(
+        metavar="FILE", help_behavior_hint="(default: the one FOLDER/replicates_sweep.json records, if any)")] = None
     """the pre-registration (preregistration.py) to report against: its primary contrasts first, Holm over each
-    family, every departure from it (default: the one recorded in FOLDER/replicates_sweep.json, if any)"""
-    alpha: float | None = None
-    """the level of the verdicts (default: the pre-registration's, else 0.05)"""
+    family, every departure from it"""
+    alpha: Annotated[float | None, tyro.conf.arg(
+        metavar="FLOAT", help_behavior_hint="(default: the pre-registration's, else 0.05)")] = None
+    """the level of the verdicts"""
 
 
 class ReportError(ValueError):

@@ -899,10 +899,15 @@ def report(args: Args) -> dict:
         args, sources, [p for _, p, _ in whole_games])
     if args.pool and len(sources) > 1:
         sources = [pooled(sources)]
+    runless = []  # a committed results folder: its whole games redraw, its tables and curves need the run folders
     for s in sources:
         read_runs(s)
         if not s.runs:
-            raise ReportError(f"{', '.join(map(str, s.inputs))}: no run folders with args.json yet")
+            runless.append(", ".join(map(str, s.inputs)))
+    if runless and not whole_games:
+        raise ReportError(f"{'; '.join(runless)}: no run folders with args.json and no whole_games.json, expected a "
+                          f"pipeline folder, run folders or --whole-games FILE")
+    sources = [s for s in sources if s.runs]
     out.mkdir(parents=True, exist_ok=True)
     written, missing, groups = [], [], []
     if sources:
@@ -910,7 +915,10 @@ def report(args: Args) -> dict:
         written += write_curves(out, sourced_chains, args.grid_points)
     if whole_games:
         written += write_whole_games(out, whole_games, args.bootstrap_resamples, args.bootstrap_seed)
-    removed = remove_stale(out, written)
+    # without the run folders nothing this report did not write is stale: the committed tables stay
+    removed = remove_stale(out, written) if not runless else []
+    missing += [f"{r}: no run folders (not committed): Table 4.4 and the curves need them, not redrawn; the whole-game "
+                f"tables redrawn from whole_games.json" for r in runless]
     return {"out": out, "written": written, "removed": removed, "missing": missing,
             "runs": sum(len(s.runs) for s in sources), "groups": sum(len(g) for _, g in groups),
             "sources": len(sources), "whole_games": len(whole_games)}

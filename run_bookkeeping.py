@@ -295,6 +295,31 @@ def env_states_from_checkpoint(states: list[dict]) -> list[dict]:
 
 
 # ----- a stage's inputs, checked together; the run folder ----------------------------------------------------------
+# each numeric flag's range: (lowest, highest, whether the lowest is allowed); None: no bound (issue 43.5)
+NUMBER_RANGES = {
+    "seed": (0, None, True), "torch_threads": (0, None, True), "total_timesteps": (1, None, True),
+    "max_episode_frames": (1, None, True), "num_envs": (1, None, True), "num_steps": (1, None, True),
+    "num_minibatches": (1, None, True), "update_epochs": (1, None, True), "save_every_updates": (1, None, True),
+    "score_window_episodes": (1, None, True), "capacity_of_column": (0, None, True),
+    "candidate_every_steps": (-1, None, True), "learning_rate": (0, None, False), "clip_coef": (0, None, False),
+    "kl_target": (0, None, False), "vf_clip": (0, None, False), "max_grad_norm": (0, None, False),
+    "kl_coeff": (0, None, True), "ent_coef": (0, None, True), "vf_coef": (0, None, True), "gamma": (0, 1, False),
+    "gae_lambda": (0, 1, True), "minatar_sticky_action_prob": (0, 1, True)}
+
+
+def check_numbers(args) -> None:
+    """Every numeric flag in its range, or a one-line SystemExit naming it (before anything is written)."""
+    for name, (low, high, low_allowed) in NUMBER_RANGES.items():
+        value = getattr(args, name)
+        if value is None:  # an optional flag left unset (--max-grad-norm)
+            continue
+        if not math.isfinite(value) or (value < low if low_allowed else value <= low) or (high is not None
+                                                                                            and value > high):
+            wanted = (f"{'>=' if low_allowed else '>'} {low}" if high is None else
+                      f"in {'[' if low_allowed else '('}{low}, {high}]")
+            raise SystemExit(f"error: {flag(name)} {value}: expected a number {wanted}")
+
+
 @dataclass
 class Stage:
     """What the flags (or the resumed run) ask for, checked against each other before anything is built."""
@@ -323,6 +348,7 @@ def stage_inputs(args, ranks: Ranks) -> Stage:
                              f"{ranks.world_size} process(es) (WORLD_SIZE); resume with the run's torchrun "
                              f"--nnodes x --nproc-per-node = {saved_world_size}")
         check_resume_inputs(args.resume, resume_ckpt.get("lineage") or {})
+    check_numbers(args)
     check_split(args, ranks)
     check_plateau_flags(args)
 

@@ -178,7 +178,8 @@ def seeds_sentence(items: list[tuple[str, Path, dict]]) -> str:
 
 
 def whole_games_md(items: list[tuple[str, Path, dict]], resamples: int, seed: int) -> str:
-    legend = "; ".join(f"**{name}**: {what}" for name, what in WHOLE_GAME_AGENTS.items())
+    present = {name for _, _, h in items for name in h["agents"]}  # the legend names the agents the files have
+    legend = "; ".join(f"**{name}**: {what}" for name, what in WHOLE_GAME_AGENTS.items() if name in present)
     md = ["# Whole games from the real start\n", f"Agents: {legend}.\n",
           f"Per-game scores of every agent and seed; every seed and agent plays the same games (one whole-game "
           f"seed, game j from the same start and stream), so the 95% CIs resample seeds and game indices together "
@@ -210,8 +211,7 @@ def whole_games_md(items: list[tuple[str, Path, dict]], resamples: int, seed: in
         md.append("|---|---|---|---|")
         for key, p in h["probability_of_improvement"].items():
             x, y = key.split("_over_")
-            if p is None:
-                md.append(f"| {x} over {y} | — (not both in the file) | — | — |")
+            if p is None:  # an agent the file does not have (an earlier pipeline, or a subset of --controls)
                 continue
             md.append(f"| {x} over {y} | {p['value']:.3f} [{p['ci95'][0]:.3f}, {p['ci95'][1]:.3f}] | "
                       f"{p['n_games_x']} / {p['n_games_y']} | {p['n_seeds_x']} / {p['n_seeds_y']} |")

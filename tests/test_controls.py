@@ -78,7 +78,8 @@ def test_the_stacks_compute_what_their_models_compute():
 
 
 def test_the_control_flags_are_refused_outside_their_mode(tmp_path):
-    for flags, says in ((["--capacity-of-column", "2"], "--capacity-of-column 2: expected K >= 2 with --memento-buffer"),
+    for flags, says in ((["--capacity-of-column", "2"],
+                         "--capacity-of-column 2: expected K >= 2 with --memento-buffer"),
                         (["--untrained-earlier-columns"], "--untrained-earlier-columns needs --init-checkpoint")):
         run = subprocess.run([sys.executable, str(ROOT / "ppo_pnn_memento.py"), "--env-id", GAME, *flags,
                               "--total-timesteps", "64", "--wandb-mode", "disabled"], cwd=tmp_path,

@@ -415,3 +415,19 @@ def test_the_plateau_rule_runs_on_the_runs_per_game_scores(capsys):
     out = capsys.readouterr().out
     assert "1,280 of 1,290 agent steps: the budget rounds down to whole updates of 128" in out
     assert f"plateau detected at step {first_pair:,}" in out
+
+
+@pytest.mark.parametrize("flags,says", [
+    (["--total-timesteps", "-100"], "--total-timesteps -100: expected a number >= 1"),
+    (["--num-envs", "0"], "--num-envs 0: expected a number >= 1"),
+    (["--gamma", "1.5"], "--gamma 1.5: expected a number in (0, 1]"),
+    (["--learning-rate", "0"], "--learning-rate 0.0: expected a number > 0"),
+    (["--gae-lambda", "-0.1"], "--gae-lambda -0.1: expected a number in [0, 1]"),
+    (["--seed", "-1"], "--seed -1: expected a number >= 0")])
+def test_a_number_out_of_range_is_a_one_line_error_and_writes_nothing(tmp_path, flags, says):
+    # issue 43.5: `--total-timesteps -100` printed "-1 updates", exited 0 and wrote runs/<run>/latest.pt
+    run = subprocess.run([sys.executable, str(ROOT / "ppo_pnn_memento.py"), "--env-id", "MinAtar/Breakout-v1",
+                          "--wandb-mode", "disabled", *flags], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 1 and run.stderr.strip().splitlines() == [f"error: {says}"], run.stderr[-800:]
+    assert not (tmp_path / "runs").exists()

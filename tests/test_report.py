@@ -309,10 +309,11 @@ def test_whole_games_headline_table_and_figure(tmp_path):
     assert q["value"] == pytest.approx(brute) and q["ci95"][0] < q["value"] < q["ci95"][1] and 0.5 < brute < 0.9
     assert p["memento_pnn_score_over_pnn_normal"] is None  # not in the file
     md = (pipe / "whole_games.md").read_text()
-    assert "**memento_score**:" in md and "**pnn_normal**:" in md  # the legend names every agent
+    # the legend names the file's agents only (issue 43.11: not pnn_normal, which this file does not have)
+    assert "**memento_score**:" in md and "**pnn_normal**:" not in md
     assert "| base_checkpoint | 1 | 50 |" in md and "— (n=1)" in md
     assert "| memento_pnn_score over base_final | 1.000 [1.000, 1.000] | 150 / 150 | 3 / 3 |" in md
-    assert "| memento_pnn_score over pnn_normal | — (not both in the file) |" in md
+    assert "over pnn_normal" not in md  # no empty row for an agent the file does not have
     assert "c1 0.70, c2 0.30 (n=3)" in md
     # the table's text follows its n and shares: a selector that never hands over says so, the other does not
     rows = {line.split(" | ")[0].strip("| "): line for line in md.splitlines() if line.startswith("| ")}

@@ -57,13 +57,13 @@ import numpy as np
 import torch
 import tyro
 
-import cli
-import column_selector as cs
-from analysis_games import (Agent, AnalysisError, FixedColumn, bootstrap_ci, estimate, find_agents, fmt_ci, play_games,
-                            save_figure)
+from cli.sections import flatten, sectioned
+from evaluation import column_selector as cs
+from evaluation.analysis_games import (Agent, AnalysisError, FixedColumn, bootstrap_ci, estimate, find_agents, fmt_ci,
+                                       play_games, save_figure)
+from evaluation.transfer_analysis import plot_alphas, plot_transfer, reading_transfer, transfer_md, transfer_study
 from memento_env import MementoBuffer, atomic_write
 from pnn import PNN, CheckpointError
-from transfer_analysis import plot_alphas, plot_transfer, reading_transfer, transfer_md, transfer_study
 
 ROOT = Path(__file__).resolve().parent
 FORMAT = "memento-pnn analysis v1"
@@ -306,7 +306,7 @@ def plot_embeddings(path: Path, method: str, maps: dict, samples: list[Sample], 
 
 def render(obs: np.ndarray) -> np.ndarray:
     """MinAtar's channels as coloured cells, an Atari stack's newest frame as a grey image (videos.py)."""
-    import videos
+    from evaluation import videos
 
     return videos.render_observation(obs)
 
@@ -727,7 +727,7 @@ def analyse(args: Args, command: str | None, t0: float) -> dict:
     return {"out": out, "written": written, "observations": obs, "transfer": transfer, "wall_s": wall}
 
 
-# --help in groups (cli.py): the first field of each -> (group, title); what an unset flag does; metavars
+# --help in groups (cli/sections.py): the first field of each -> (group, title); what an unset flag does; metavars
 HELP_SECTIONS = {"paths": ("inputs", "What to analyse and where to write"),
                  "seed": ("games", "The games both studies play"),
                  "pool_size": ("observations", "Sec. 4.2.3: the observation space (Fig. 4.5-4.6, classifier, "
@@ -741,9 +741,9 @@ METAVARS = {"paths": "FOLDER [FOLDER ...]", "out": "PATH", "embedding_run": "RUN
 
 
 def main(argv: list[str] | None = None) -> int:
-    parsed = tyro.cli(cli.sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS), args=argv,
+    parsed = tyro.cli(sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS), args=argv,
                       description=__doc__.split("\n\n")[0])
-    args = Args(**cli.flatten(parsed))
+    args = Args(**flatten(parsed))
     try:
         given = list(sys.argv[1:] if argv is None else argv)
         for i, a in enumerate(given[:-1]):  # the note is printed above; the command line names it only

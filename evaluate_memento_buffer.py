@@ -77,13 +77,13 @@ import numpy as np
 import torch
 import tyro
 
-import cli
-import column_selector
-import game_backends
+from cli.sections import flatten, sectioned
+from evaluation import column_selector
+from evaluation import videos
+from evaluation.buffer_summary import format_summary, make_summary
+from games import game_backends
+from games.game_backends import check_restore_fidelity, make_vector_env
 import memento_env
-import videos
-from buffer_summary import format_summary, make_summary
-from game_backends import check_restore_fidelity, make_vector_env
 from memento_env import MementoBuffer, atomic_write, check_same_game, sha256_file
 from pnn import PNN, load_checkpoint
 
@@ -172,7 +172,7 @@ class Args:
     """seconds between progress lines on stderr"""
 
 
-# --help in sections (cli.py): the first field of each section -> (group, title); what an unset flag does
+# --help in sections (cli/sections.py): the first field of each section -> (group, title); what an unset flag does
 HELP_SECTIONS = {"checkpoint": ("input", "What to evaluate"),
                  "num_episodes": ("episodes", "Episodes and actions (Sec. 3.3.1)"),
                  "memento_buffer": ("start", "Start states (Sec. 4.2.2)"),
@@ -187,9 +187,9 @@ METAVARS = {"checkpoint": "PATH", "column": "INT", "memento_buffer": "PATH", "se
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """The command line as Args, --help grouped in HELP_SECTIONS (the flags stay flat)."""
-    parsed = tyro.cli(cli.sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS), args=argv,
+    parsed = tyro.cli(sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS), args=argv,
                       description=__doc__.split("\n\n")[0])
-    return Args(**cli.flatten(parsed))
+    return Args(**flatten(parsed))
 
 
 # ----- small helpers ------------------------------------------------------------------------------------------
@@ -745,7 +745,8 @@ def whole_game_selector(args: Args, ckpt_path: Path, ckpt: dict, num_columns: in
             "column_policy": "score", "switch_quantile": args.switch_quantile, "switch_scores": bounds,
             "context_buffers": [{"path": str(Path(b).resolve()), "sha256": sha256_file(b)} for b in buffers]}
     if not args.selector:
-        raise EvaluatorError("--policy learned needs --selector, a probe file written by column_selector.py")
+        raise EvaluatorError("--policy learned needs --selector, a probe file written by "
+                             "python -m evaluation.column_selector")
     probe = column_selector.load_probe(args.selector, sha256_file(ckpt_path))
     buffers = [b["path"] for b in probe["provenance"]["buffers"] if Path(b["path"]).is_file()]
     check_disjoint_seed(args.seed, buffer_seeds(buffers), "the stage-2 seed of the probe's buffers")

@@ -1,11 +1,12 @@
 """memento_env.py — what every game backend shares: the Memento reset, the episode counters and frame budget, the
 Memento buffer file and its checks, and the backend contract (ClonableVectorEnv). It imports no backend.
 
-The backends (atari_env.py, minatar_env.py, gym_env.py) build on this module; game_backends.py picks one by env id
-(make_vector_env, env_info_for, observation_shape, check_restore_fidelity). A column trained in stage 1 sees exactly
+The backends (games/atari_env.py, minatar_env.py, gym_env.py) build on this module; games/game_backends.py picks one
+by env id (make_vector_env, env_info_for, observation_shape, check_restore_fidelity). A column trained in stage 1 sees exactly
 the observations it sees in stages 2 and 3 (thesis Sec. 3.2.2, 4.1.2) because all of them build their envs there.
 A clonable backend's vector env satisfies `ClonableVectorEnv` and starts its Memento episodes with `memento_reset`,
-so a third backend (Procgen, a robot simulator: Sec. 5.2) is one more file and one more branch in game_backends.py.
+so a third backend (Procgen, a robot simulator: Sec. 5.2) is one more file in games/ and one more branch in
+games/game_backends.py.
 This module and the backends must not import torch: Atari's worker processes stay small.
 
 The frame cap (`max_episode_frames`) counts the frames since the episode's start state, a fresh game or a

@@ -76,14 +76,14 @@ import threading
 import time
 from pathlib import Path
 
-import pipeline_summary
-import preregistration
-from pipeline_commands import StageCommands
-from pipeline_jobs import JobRunner
-from pipeline_plan import (FORMAT_VERSION, TRAINER, Args, NoPlateauError, PipelineError, Stage, check_stage_flags,
-                           code_record, default_out, files_match, load_record, now, parse_args, plan_stages,
-                           planned_steps_line, plateau_note, read_train_state, sha256, trainer_flags, training_finished,
-                           write_json_atomic)
+from protocol import pipeline_summary
+from protocol import preregistration
+from protocol.pipeline_commands import StageCommands
+from protocol.pipeline_jobs import JobRunner
+from protocol.pipeline_plan import (FORMAT_VERSION, TRAINER, Args, NoPlateauError, PipelineError, Stage,
+                                    check_stage_flags, code_record, default_out, files_match, load_record, now,
+                                    parse_args, plan_stages, planned_steps_line, plateau_note, read_train_state, sha256,
+                                    trainer_flags, training_finished, write_json_atomic)
 
 
 # ----- the pipeline -------------------------------------------------------------------------------------------
@@ -416,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = parse_args(argv, __doc__.split("\n\n")[0])
         if args.env_ids or args.replicates:  # several games, or bases as replicates: one pipeline each
-            import sweep
+            from protocol import sweep
 
             return sweep.run_sweep(args) if args.env_ids else sweep.run_replicates(args, argv)
         check_stage_flags(args)

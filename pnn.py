@@ -596,7 +596,8 @@ class SummaryArgs:
     columns: int = 1
     """number of columns"""
     obs_shape: tuple[int, ...] = (4, 84, 84)
-    """observation shape: (4, 84, 84) for the Atari stack, (d,) for an MLP column"""
+    """observation shape: 4 84 84 for the Atari stack, C 10 10 (or MinAtar's own 10 10 C) for MinAtar, d for an MLP
+    column"""
     alpha_init: float = 0.01
     """initial value of every adapter scalar alpha (Table 4.1)"""
     stack: tuple[str, ...] = ()
@@ -612,6 +613,9 @@ if __name__ == "__main__":
     import tyro
 
     args = tyro.cli(SummaryArgs, description=SummaryArgs.__doc__)
+    for name, value in (("--columns", args.columns), ("--num-actions", args.num_actions)):
+        if value < 1:
+            sys.exit(f"error: {name} {value}: expected a number >= 1")
     if args.stack:
         if len(args.stack) < 2 or not args.output:
             sys.exit("error: --stack needs two or more checkpoints (BASE.pt TOP.pt [TOP.pt ...]) and --output OUT.pt")
@@ -622,4 +626,15 @@ if __name__ == "__main__":
         print(f"stacked {args.stack[0]} (column 1) and " + ", ".join(
             f"{t} (column {j})" for j, t in enumerate(args.stack[1:], start=2)) + f", zero adapters -> {args.output}")
     else:
-        print(summary(PNN(args.obs_shape, args.num_actions, args.columns, args.alpha_init)))
+        given = " ".join(map(str, args.obs_shape))
+        shape = tuple(args.obs_shape)
+        if len(shape) == 3 and shape[:2] == (10, 10) and shape[1:] != (10, 10):  # MinAtar's (height, width, channels)
+            shape = (shape[2], 10, 10)
+            print(f"--obs-shape {given}: MinAtar's (height, width, channels) order, read as the network's (channels, "
+                  f"height, width) = {shape}")
+        fits = (len(shape) == 1 and shape[0] >= 1) or (len(shape) == 3 and shape[0] >= 1 and shape[1:] in ((84, 84),
+                                                                                                        (10, 10)))
+        if not fits:
+            sys.exit(f"error: --obs-shape {given} fits neither network: expected C 84 84 (Table 4.2's Atari stack), "
+                     f"C 10 10 or MinAtar's 10 10 C, or d (an MLP column)")
+        print(summary(PNN(shape, args.num_actions, args.columns, args.alpha_init)))

@@ -21,10 +21,10 @@ gradients are averaged over them: the batch, the minibatch and every default mea
 
 Read top to bottom: Args; the pure pieces (GAE, the KL rules); the PPO loss; setup (envs, model, Adam); one
 update's phases (rollout, GAE, the PPO epochs) and what follows it (metrics, best.pt, the plateau check,
-candidates); train(), the loop that calls them; the command line. Elsewhere, each in one file: the plateau rule
-(plateau.py); the run's bookkeeping (run_bookkeeping.py: what stage inputs and resumes may combine, the run folder,
-checkpoints, wandb, the opening and closing lines); the torchrun collectives and the device (ranks.py: in one
-process each collective is a no-op).
+candidates); train(), the loop that calls them; the command line. Elsewhere, each in one file of training/: the
+plateau rule (plateau.py); the run's bookkeeping (run_bookkeeping.py: what stage inputs and resumes may combine, the
+run folder, checkpoints, wandb, the opening and closing lines); the torchrun collectives and the device (ranks.py: in
+one process each collective is a no-op).
 """
 
 from __future__ import annotations
@@ -46,17 +46,17 @@ import numpy as np
 import torch
 import tyro
 
-import cli
-from game_backends import make_vector_env
+from cli.sections import flag_pair, flatten, sectioned
+from games.game_backends import make_vector_env
 from memento_env import atomic_write, check_same_game, is_atari_id
-from plateau import check_boundaries, plateau_check, plateau_reached
 from pnn import PNN, capacity_matched_layers
-from ranks import (Ranks, all_gather, all_mean, average_gradients, global_explained_variance, global_mean_std,
-                   leave_ranks, rank_seeds, ranks_from_env, start_ranks, training_device)
-from run_bookkeeping import (ETA_WINDOW_UPDATES, MODES_WITH_A_NEW_COLUMN, MetricsLog, Stage, StopFlag, announce,
-                             candidate_name, continued_kl_coeff, continued_optimizer_state, env_states_from_checkpoint,
-                             finish, format_duration, new_run_dir, new_train_state, resume_run, save, stage_inputs,
-                             start_wandb, stop_agreed)
+from training.plateau import check_boundaries, plateau_check, plateau_reached
+from training.ranks import (Ranks, all_gather, all_mean, average_gradients, global_explained_variance, global_mean_std,
+                            leave_ranks, rank_seeds, ranks_from_env, start_ranks, training_device)
+from training.run_bookkeeping import (ETA_WINDOW_UPDATES, MODES_WITH_A_NEW_COLUMN, MetricsLog, Stage, StopFlag,
+                                      announce, candidate_name, continued_kl_coeff, continued_optimizer_state,
+                                      env_states_from_checkpoint, finish, format_duration, new_run_dir, new_train_state,
+                                      resume_run, save, stage_inputs, start_wandb, stop_agreed)
 
 
 @dataclass
@@ -213,7 +213,7 @@ class Args:
         return self.batch_size // self.num_minibatches
 
 
-# ----- pure pieces: GAE, KL adaptation (the plateau rule: plateau.py) ----------------------------------------------
+# ----- pure pieces: GAE, KL adaptation (the plateau rule: training/plateau.py) -------------------------------------
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
                 gamma: float, gae_lambda: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Advantages and value targets for a (T, N) fragment. dones[t] = the episode ended with the action of step t
@@ -327,7 +327,7 @@ def ppo_loss(model: PNN, batch: RolloutBatch, rows: torch.Tensor, kl_coeff: floa
 
 
 
-# ----- setup: process, envs, model (stage inputs and the run folder: run_bookkeeping.py) ----------------------------
+# ----- setup: process, envs, model (stage inputs and the run folder: training/run_bookkeeping.py) -------------------
 def seed_and_place(args: Args, ranks: Ranks) -> tuple[Ranks, torch.device]:
     """Seed python, numpy and torch (each rank its own stream; one process: --seed), pick the device and, under
     torchrun, join the process group."""
@@ -775,7 +775,7 @@ def train(args: Args) -> dict:
         leave_ranks(ranks)
 
 
-# ----- command line: --help in Args' sections, the flags flat as CleanRL's (cli.py) ---------------------------------
+# ----- command line: --help in Args' sections, the flags flat as CleanRL's (cli/sections.py) -------------------------
 # the first field of each section of Args (as its comments divide it) -> the --help group it opens and its title
 HELP_SECTIONS = {"exp_name": ("run", "Run, logging and hardware"),
                  "env_id": ("stage", "Game and stage inputs (the eight modes: base, fresh Memento, fresh wide, "
@@ -804,11 +804,11 @@ EXTRA_FLAGS = {"track": ("wandb_mode", "CleanRL's --track: the same as --wandb-m
 def parse_args(argv: list[str] | None = None) -> Args:
     """The command line as Args (tyro, with the module docstring as the description)."""
     # the description is the docstring up to its last paragraph, which is for readers of the code
-    parsed = tyro.cli(cli.sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS, flag_pairs=FLAG_PAIRS,
+    parsed = tyro.cli(sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS, flag_pairs=FLAG_PAIRS,
                                     extra_flags=EXTRA_FLAGS),
                       args=argv, description=__doc__.split("\nRead top to bottom")[0])
-    flat = cli.flatten(parsed)
-    flat["add_column"] = cli.flag_pair(flat, "add_column", "error: --add-column adds a new column, --no-add-column "
+    flat = flatten(parsed)
+    flat["add_column"] = flag_pair(flat, "add_column", "error: --add-column adds a new column, --no-add-column "
                                                            "keeps training the last one: pass one")
     if flat.pop("track"):
         if flat["wandb_mode"] == "disabled":

@@ -30,10 +30,11 @@ from typing import Annotated
 import numpy as np
 import tyro
 
-import preregistration
-import stats
-from pipeline_plan import whole_games_json
-from whole_games_report import draw_means_and_ecdfs
+from cli.sections import check_numbers
+from protocol import preregistration
+from protocol.pipeline_plan import whole_games_json
+from reporting import stats
+from reporting.whole_games_report import draw_means_and_ecdfs
 
 # the whole-game agents in table order, and the controls Memento-PNN (score selector) is compared with
 # (an agent that a replicate folder lacks, e.g. the committed results' before it existed, is left out of its report)
@@ -405,7 +406,7 @@ def plot(path: Path, result: dict, matrices: dict[str, np.ndarray]) -> None:
     import matplotlib.pyplot as plt
 
     agents = list(result["agents"])
-    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 0.5 * len(agents) + 2.5))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(14, 0.5 * len(agents) + 2.5))
     draw_means_and_ecdfs(left, right, [(a, a, result["agents"][a]["mean"], result["agents"][a]["replicate_means"],
                                         matrices[a].ravel()) for a in agents], "replicate")
     left.set_title(f"{result['env_id']}, context {result.get('context', 2)}: {len(result['replicate_seeds'])} bases",
@@ -453,6 +454,7 @@ def departures(folder: Path, prereg: preregistration.Preregistration, replicates
 def report(args: Args) -> dict:
     folder = Path(args.folder)
     out = Path(args.out) if args.out else folder
+    check_numbers(args, {"bootstrap_resamples": (1, None, True), "bootstrap_seed": (0, None, True)})
     if args.context < 2:
         raise ReportError(f"--context {args.context}: expected >= 2 (context 1 has no compared agents)")
     replicates = read_replicates(folder, args.context)

@@ -47,8 +47,9 @@ from typing import Annotated
 import numpy as np
 import tyro
 
-import stats
-from whole_games_report import fmt, game_name, plural, read_whole_games, write_whole_games
+from cli.sections import check_numbers
+from reporting import stats
+from reporting.whole_games_report import fmt, game_name, plural, read_whole_games, write_whole_games
 
 # Table 4.4's compared agents, in its column order (pnn_normal: a new column on the normal game, issue 20.3)
 AGENTS = ("base_final", "pnn_normal", "memento", "memento_pnn")
@@ -554,7 +555,8 @@ def window_text(runs: list[Run], final_steps: int) -> str:
         return f"final {fmt_steps(final_steps)} agent steps"
     lengths = [r.last_step for r in runs]
     if all(final_steps >= n for n in lengths):
-        return (f"whole {fmt_span(lengths)} agent steps (shorter than --final-steps {fmt_steps(final_steps)})")
+        return (f"all {fmt_span(lengths)} agent steps of each run (each is shorter than the final window of "
+                f"{fmt_steps(final_steps)} steps)")
     windows = [min(final_steps, n) for n in lengths]
     return f"final {fmt_span(windows)} of its {fmt_span(lengths)} agent steps"
 
@@ -884,9 +886,8 @@ def remove_stale(out: Path, written: list[str]) -> list[str]:
 
 
 def report(args: Args) -> dict:
-    if args.final_steps < 1 or args.grid_points < 2 or args.bootstrap_resamples < 1:
-        raise ReportError(f"--final-steps {args.final_steps} / --grid-points {args.grid_points} / "
-                          f"--bootstrap-resamples {args.bootstrap_resamples}: expected >= 1 / >= 2 / >= 1")
+    check_numbers(args, {"final_steps": (1, None, True), "grid_points": (2, None, True),
+                         "bootstrap_resamples": (1, None, True)})
     if not args.paths and not args.whole_games:
         raise ReportError("no folder given, expected a pipeline folder or run folders (or --whole-games FILE)")
     sources = find_sources(args.paths)

@@ -47,10 +47,13 @@ class Args:
 def env_seconds(env_id: str, num_envs: int, steps: int, memento: bool) -> float:
     import memento_env as me
 
-    try:  # make_vector_env lives in game_backends.py since issue 31; a tree from before has it in memento_env
-        import game_backends as gb
+    try:  # make_vector_env: in games/game_backends.py since issue 42, game_backends.py since issue 31, else memento_env
+        from games import game_backends as gb
     except ImportError:
-        gb = me
+        try:
+            import game_backends as gb
+        except ImportError:
+            gb = me
     kwargs = {"num_workers": 0} if me.is_atari_id(env_id) else {}
     buffer = None
     if memento:  # a buffer of states this env reaches under random play (its building is not timed)

@@ -27,7 +27,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import evaluate_memento_buffer as ev  # noqa: E402
-from game_backends import make_vector_env  # noqa: E402
+from games.game_backends import make_vector_env  # noqa: E402
 from pnn import PNN, save_checkpoint  # noqa: E402
 
 

@@ -28,9 +28,9 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from game_backends import make_vector_env
+from games.game_backends import make_vector_env
+from games.minatar_env import minatar_spec  # noqa: E402
 from memento_env import MementoBuffer  # noqa: E402
-from minatar_env import minatar_spec  # noqa: E402
 from pnn import PNN  # noqa: E402
 from ppo_pnn_memento import Args as TrainArgs  # noqa: E402
 from ppo_pnn_memento import train  # noqa: E402

@@ -34,9 +34,9 @@ import torch.nn.functional as F
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import ppo_pnn_memento  # noqa: E402
 import pnn  # noqa: E402
 from pnn import PNN  # noqa: E402
+import ppo_pnn_memento  # noqa: E402
 
 REAL_LAYER = pnn.PNNBlock.layer
 

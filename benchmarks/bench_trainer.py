@@ -39,7 +39,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from game_backends import make_vector_env
+from games.game_backends import make_vector_env
 from memento_env import MementoBuffer  # noqa: E402
 from pnn import PNN  # noqa: E402
 from ppo_pnn_memento import Args as TrainArgs  # noqa: E402

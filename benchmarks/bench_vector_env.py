@@ -20,9 +20,9 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import game_backends as gb  # noqa: E402
+from games import game_backends as gb  # noqa: E402
+from games.atari_env import rom_name  # noqa: E402
 import memento_env as me  # noqa: E402
-from atari_env import rom_name  # noqa: E402
 
 
 @dataclass

@@ -14,9 +14,9 @@ import torch
 
 import analyze
 import evaluate_memento_buffer as ev
-import game_backends as gb
+from evaluation import transfer_analysis
+from games import game_backends as gb
 import memento_env as me
-import transfer_analysis
 from pnn import PNN
 from ppo_pnn_memento import Args as TrainArgs, train
 
@@ -28,7 +28,8 @@ TINY_TRAIN = dict(env_id=GAME, num_envs=4, num_steps=16, num_minibatches=2, upda
 @pytest.fixture(scope="module")
 def tiny_pipeline(tmp_path_factory):
     """The layout pipeline.py writes (runs/, buffers/, every path relative to the folder), made by the stage
-    functions themselves in one process: base run, stage 2 (16 games), a Memento-PNN column from that buffer."""
+    functions themselves in one process: base run, stage 2 (16 games), a Memento-PNN column from that buffer and its
+    random_column_pnn twin (the same new column over the base column reset to its initialisation)."""
     folder = tmp_path_factory.mktemp("analyze") / "tiny_pipeline"
     (folder / "buffers").mkdir(parents=True)
     cwd = os.getcwd()
@@ -41,6 +42,9 @@ def tiny_pipeline(tmp_path_factory):
         assert code == 0
         train(TrainArgs(**TINY_TRAIN, seed=1, run_name="c2_memento_pnn_s1", init_checkpoint="runs/c1_base_s1/best.pt",
                         memento_buffer="buffers/c1_buffer.npz"))
+        train(TrainArgs(**TINY_TRAIN, seed=1, run_name="c2_random_column_pnn_s1",
+                        init_checkpoint="runs/c1_base_s1/best.pt", memento_buffer="buffers/c1_buffer.npz",
+                        untrained_earlier_columns=True))
     finally:
         os.chdir(cwd)
     return folder
@@ -94,16 +98,25 @@ def test_command_writes_every_file_of_both_analyses(tiny_pipeline, tmp_path, mon
     sel = obs["selector"]
     assert sel["score_selector"]["score"]["n"] == 4 and sel["learned_selector"]["score"]["n"] == 4
     transfer = json.loads((out / "transfer.json").read_text())
-    (res,) = transfer["checkpoints"]
-    assert res["run"] == "c2_memento_pnn_s1" and res["games"] == 4 and res["layers"] == ["conv1", "fc"]  # MinAtar's fully connected layer
-    for layer in res["layers"]:
-        shares = [r["afs"] for r in res["rows"] if r["layer"] == layer]
-        assert len(shares) == 2 and abs(sum(shares) - 1) < 1e-9
-    assert {a["adapter"] for a in transfer["alphas"]} == {"fc <- column 1", "policy head <- column 1",
-                                                          "value head <- column 1"}
+    res, untrained = transfer["checkpoints"]  # Memento-PNN first, then its twin over the untrained column
+    assert (res["run"], untrained["run"]) == ("c2_memento_pnn_s1", "c2_random_column_pnn_s1")
+    assert (res["mode"], untrained["mode"]) == ("memento_pnn", "random_column_pnn")
+    assert res["games"] == 4 and res["layers"] == ["conv1", "fc"]  # MinAtar's fully connected layer
+    for checkpoint in (res, untrained):
+        for layer in checkpoint["layers"]:
+            shares = [r["afs"] for r in checkpoint["rows"] if r["layer"] == layer]
+            assert len(shares) == 2 and abs(sum(shares) - 1) < 1e-9
+    assert {(a["run"], a["adapter"]) for a in transfer["alphas"]} == {
+        (run, adapter) for run in (res["run"], untrained["run"])
+        for adapter in ("fc <- column 1", "policy head <- column 1", "value head <- column 1")}
     md = (out / "analysis.md").read_text()
     assert md.startswith("# Observation space and transfer: Breakout (MinAtar)\n\nA tiny test pipeline.")
     assert f"python analyze.py {tiny_pipeline}" in md and "git HEAD" in md and "![umap](embedding_umap.png)" in md
+    column1 = {r["layer"]: r["afs"] for r in res["rows"] if r["column"] == 1}
+    column1_untrained = {r["layer"]: r["afs"] for r in untrained["rows"] if r["column"] == 1}
+    assert (f"Column 1's AFS share, trained base column (c2_memento_pnn_s1) against the same column untrained "
+            f"(c2_random_column_pnn_s1): conv1 {column1['conv1']:.2f} [") in md
+    assert f" vs {column1_untrained['fc']:.2f} [" in md
 
 
 def test_afs_of_a_two_column_checkpoint_sums_to_one_per_layer(tiny_pipeline):

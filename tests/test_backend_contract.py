@@ -4,7 +4,7 @@ episodes through the one memento_reset, drawing the buffer row from the env's ow
 import numpy as np
 import pytest
 
-import game_backends as gb
+from games import game_backends as gb
 import memento_env as me
 
 GAMES = {"atari": ("BreakoutNoFrameskip-v4", 3), "minatar": ("MinAtar/Breakout-v1", 2)}  # id, streams per env

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-import column_selector as cs
 import evaluate_memento_buffer as ev
-import game_backends as gb
+from evaluation import column_selector as cs
+from games import game_backends as gb
 import memento_env as me
 from pnn import PNN, save_checkpoint
 
@@ -144,7 +144,7 @@ def test_capture_video_writes_the_first_episodes_with_one_frame_per_step(tmp_pat
     results, stats = ev.evaluate(setup, progress=False)
     written = sorted((tmp_path / "videos").glob("*.mp4"))
     assert [p.name for p in written] == ["episode_0000.mp4", "episode_0001.mp4"]  # the first N episodes only
-    import videos
+    from evaluation import videos
 
     for path, r in zip(written, results):
         assert videos.count_frames(path) == r.agent_steps  # one frame per agent step, reopened from disk

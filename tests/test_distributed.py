@@ -200,8 +200,8 @@ def test_interrupted_two_rank_run_resumes_to_the_uninterrupted_one(uninterrupted
 
 def test_a_stop_requested_while_the_ranks_agree_is_kept_for_the_next_agreement(monkeypatch):
     # the signal handler runs when the all-reduce returns: its request came after this rank's flag was sent
-    import run_bookkeeping
-    from ranks import Ranks
+    from training import run_bookkeeping
+    from training.ranks import Ranks
 
     stop = run_bookkeeping.StopFlag()
     try:

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-import buffer_summary
 import evaluate_memento_buffer as ev
-from game_backends import make_vector_env
+from evaluation import buffer_summary
+from games.game_backends import make_vector_env
 from memento_env import MementoBuffer
 from pnn import PNN, save_checkpoint
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import atari_env  # noqa: E402
-import game_backends as gb  # noqa: E402
+from games import atari_env  # noqa: E402
+from games import game_backends as gb  # noqa: E402
 import memento_env as me  # noqa: E402
 
 BREAKOUT = "BreakoutNoFrameskip-v4"

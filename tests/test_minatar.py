@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import evaluate_memento_buffer as ev
-import game_backends as gb
+from games import game_backends as gb
 import memento_env as me
 from pnn import PNN, count_parameters, load_checkpoint
 from ppo_pnn_memento import Args, train

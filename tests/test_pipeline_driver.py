@@ -255,7 +255,7 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
         assert cmd[0] == sys.executable
         f = flags(cmd)
         if name.startswith("c1_select_s"):
-            assert cmd[1] == str(ROOT / "select_checkpoint.py") and f["--run"] == f"runs/c1_base_s{name[-1]}"
+            assert cmd[1] == str(ROOT / "protocol" / "select_checkpoint.py") and f["--run"] == f"runs/c1_base_s{name[-1]}"
             assert f["--seed"] == "100" and f["--num-envs"] == "16"
             continue
         if name.startswith(("wg_", "stack_", "probe_")):
@@ -308,7 +308,7 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
 
 
 def test_whole_games_json_holds_every_agent_on_disjoint_seeds_with_the_code(interrupted_then_finished):
-    import pipeline_plan
+    from protocol import pipeline_plan
 
     out, record = interrupted_then_finished["out"], interrupted_then_finished["after_second"]
     data = json.loads((out / "whole_games.json").read_text())

@@ -25,7 +25,7 @@ from memento_env import sha256_file
 pytest.importorskip("submitit")
 
 import pipeline  # noqa: E402
-import sweep  # noqa: E402
+from protocol import sweep  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 GAME, OTHER = "MinAtar/Breakout-v1", "MinAtar/Asterix-v1"

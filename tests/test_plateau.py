@@ -9,8 +9,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from plateau import (PlateauCheck, Window, check_plateau_flags, first_plateau, plateau_check, plateau_reached,
-                     plateau_step, window_checks)
+from training.plateau import (PlateauCheck, Window, check_plateau_flags, first_plateau, plateau_check, plateau_reached,
+                              plateau_step, window_checks)
 
 WINDOW = 250_000
 
@@ -141,7 +141,7 @@ def test_bad_plateau_flags_are_refused_in_one_line():
 @pytest.mark.parametrize("rule, expected", [("adjacent", 2_000_000), ("patience", None)])
 def test_the_trainers_check_plateau_applies_plateau_rule(rule, expected, capsys):
     from ppo_pnn_memento import Args, check_plateau
-    from run_bookkeeping import resume_args
+    from training.run_bookkeeping import resume_args
 
     args = Args(plateau_window_steps=WINDOW, plateau_rule=rule, num_envs=50, num_steps=100)  # 5,000 steps an update
     steps, scores = synthetic_games(0, seaquest_base_3_like, 250, 2_500_000, 20.0)

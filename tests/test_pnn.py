@@ -52,6 +52,20 @@ def test_summary_command_prints_table_4_3_counts():
     assert "[16, 21, 21]" in out and "[256, 1, 1]" in out
 
 
+def test_summary_command_reads_minatars_own_shape_order_and_refuses_a_shape_that_fits_no_network():
+    def summary(*shape):
+        return subprocess.run([sys.executable, "pnn.py", "--columns", "2", "--obs-shape", *shape], cwd=ROOT,
+                              capture_output=True, text=True)
+    channels_last, channels_first = summary("10", "10", "4"), summary("4", "10", "10")
+    assert channels_last.returncode == 0 and channels_first.returncode == 0
+    note, *table = channels_last.stdout.splitlines()
+    assert "(4, 10, 10)" in note and table == channels_first.stdout.splitlines()  # MinAtar's column, both orders
+    assert "[128, 1, 1]" in channels_first.stdout
+    wrong = summary("4", "50", "50")
+    assert wrong.returncode != 0 and wrong.stdout == ""
+    assert wrong.stderr.strip().count("\n") == 0 and "--obs-shape 4 50 50 fits neither network" in wrong.stderr
+
+
 @pytest.mark.parametrize("obs_shape,batch", [(ATARI, atari_batch), ((4,), vector_batch)])
 def test_training_column_2_leaves_column_1_bit_identical(obs_shape, batch):
     torch.manual_seed(0)

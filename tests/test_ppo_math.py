@@ -6,11 +6,11 @@ import pytest
 import torch
 from scipy import stats
 
-from plateau import check_boundaries, plateau_check, plateau_reached, plateau_step
 from ppo_pnn_memento import (KL_ADAPTATION, KL_COEFF_FLOOR, Args, adapt_kl_coeff, adapt_kl_coeff_rllib, compute_gae,
                              parse_args, take_rows)
-from run_bookkeeping import budget_line, stage_mode
-from ranks import rank_seeds
+from training.plateau import check_boundaries, plateau_check, plateau_reached, plateau_step
+from training.ranks import rank_seeds
+from training.run_bookkeeping import budget_line, stage_mode
 
 
 def test_gae_matches_a_hand_computed_fragment():

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-import ppo_pnn_memento
-from game_backends import make_vector_env
+from games.game_backends import make_vector_env
 from memento_env import MementoBuffer, sha256_file
 from pnn import PNN, load_checkpoint
+import ppo_pnn_memento
 from ppo_pnn_memento import Args, train
 
 ROOT = Path(__file__).resolve().parents[1]

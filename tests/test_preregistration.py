@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-import pipeline_plan
-import preregistration as prereg_mod
+from protocol import pipeline_plan
+from protocol import preregistration as prereg_mod
 from test_replicates import EVAL_ARGS, GAME, TRAIN_ARGS, pipeline_argv
 
 ROOT = Path(__file__).resolve().parents[1]

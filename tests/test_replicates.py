@@ -280,6 +280,6 @@ def test_a_preregistration_reports_its_primary_contrasts_first_and_every_departu
 
 
 def stats_holm(p):
-    import stats
+    from reporting import stats
 
     return stats.holm(p)

@@ -18,9 +18,9 @@ import pytest
 import torch
 from scipy.stats import trim_mean
 
-import report
 from memento_env import sha256_file
 from pnn import CHECKPOINT_FORMAT_VERSION
+import report
 
 ROOT = Path(__file__).resolve().parents[1]
 GAME = "MinAtar/Breakout-v1"
@@ -165,7 +165,7 @@ def fmt(x):
 def test_the_header_says_when_the_window_is_the_whole_run(pipe, tmp_path):
     assert run_report(pipe, "--out", tmp_path).returncode == 0
     md = (tmp_path / "table_4_4.md").read_text()
-    assert "whole 4.1k agent steps (shorter than --final-steps 1.0M)" in md  # the old header said "final 1.0M"
+    assert "all 4.1k agent steps of each run (each is shorter than the final window of 1.0M steps)" in md  # the old header said "final 1.0M"
 
 
 def test_fig_4_3_draws_the_chosen_base_seed_bold_not_the_mean_of_seeds(tmp_path):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-import column_selector as cs
 import evaluate_memento_buffer as ev
-import game_backends as gb
+from evaluation import column_selector as cs
+from games import game_backends as gb
 import memento_env as me
 from pnn import PNN, CheckpointError, load_checkpoint, save_checkpoint, stack_checkpoints, stack_columns
 
@@ -236,7 +236,7 @@ def test_the_pnn_normal_column_plays_from_game_starts_without_a_buffer(tmp_path)
 
 
 def test_a_resume_refuses_a_buffer_or_parent_that_changed_since_the_run_started(tmp_path):
-    from run_bookkeeping import check_resume_inputs
+    from training.run_bookkeeping import check_resume_inputs
 
     buffer, parent = tmp_path / "b.npz", tmp_path / "p.pt"
     buffer.write_bytes(b"buffer")

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.stats import trim_mean
 
-import stats
+from reporting import stats
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 7, 8, 11, 101])
@@ -106,7 +106,7 @@ def test_runs_identical_game_by_game_get_the_ci_of_one_run():
 
 def test_shared_games_ci_covers_the_mean_when_games_are_shared():
     # 5 runs share 200 games whose effects dominate: the shared bootstrap covers the true mean ~95%, the
-    # independent one far less (synthetic_coverage is the fuller table, `python stats.py`)
+    # independent one far less (synthetic_coverage is the fuller table, `python -m reporting.stats`)
     hits = {True: 0, False: 0}
     for i in range(120):
         rng = np.random.default_rng([7, i])

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-import ppo_pnn_memento
 from pnn import load_checkpoint
+import ppo_pnn_memento
 from ppo_pnn_memento import Args, train
-from run_bookkeeping import resume_args
+from training.run_bookkeeping import resume_args
 
 ROOT = Path(__file__).resolve().parents[1]
 GAME = "BreakoutNoFrameskip-v4"

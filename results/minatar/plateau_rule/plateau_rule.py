@@ -35,8 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 
-import stats  # noqa: E402
-from plateau import Window, first_plateau, window_checks  # noqa: E402
+from reporting import stats  # noqa: E402
+from training.plateau import Window, first_plateau, window_checks  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 RESULTS = ROOT / "results" / "minatar"

@@ -1,6 +1,6 @@
-"""run_bookkeeping.py — the trainer's run bookkeeping, kept out of the PPO loop: what stage inputs and resumes may
-combine (the parent checkpoint, the Memento buffer, their lineage; a resume's flags and files), the run folder
-(new or resumed, with the records and candidate checkpoints past latest.pt dropped), wandb, metrics.jsonl, the
+"""training/run_bookkeeping.py — the trainer's run bookkeeping, kept out of the PPO loop: what stage inputs and
+resumes may combine (the parent checkpoint, the Memento buffer, their lineage; a resume's flags and files), the run
+folder (new or resumed, with the records and candidate checkpoints past latest.pt dropped), wandb, metrics.jsonl, the
 stop flag, and the env states a checkpoint carries. ppo_pnn_memento.py calls these; each refusal is a one-line
 SystemExit that names the file and the field.
 """
@@ -18,10 +18,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cli import sections
 from memento_env import MementoBuffer, atomic_write, sha256_file
-from plateau import check_plateau_flags
 from pnn import PNN, load_checkpoint, save_checkpoint
-from ranks import Ranks, all_gather, any_rank, check_split, parameters_sha256
+from training.plateau import check_plateau_flags
+from training.ranks import Ranks, all_gather, any_rank, check_split, parameters_sha256
 
 # ----- stage inputs and resume: what may be combined ----------------------------------------------------------------
 # flags a resume may change: how long the run goes on, where it reports, how it runs; not what it learns
@@ -309,15 +310,7 @@ NUMBER_RANGES = {
 
 def check_numbers(args) -> None:
     """Every numeric flag in its range, or a one-line SystemExit naming it (before anything is written)."""
-    for name, (low, high, low_allowed) in NUMBER_RANGES.items():
-        value = getattr(args, name)
-        if value is None:  # an optional flag left unset (--max-grad-norm)
-            continue
-        if not math.isfinite(value) or (value < low if low_allowed else value <= low) or (high is not None
-                                                                                            and value > high):
-            wanted = (f"{'>=' if low_allowed else '>'} {low}" if high is None else
-                      f"in {'[' if low_allowed else '('}{low}, {high}]")
-            raise SystemExit(f"error: {flag(name)} {value}: expected a number {wanted}")
+    sections.check_numbers(args, NUMBER_RANGES)
 
 
 @dataclass

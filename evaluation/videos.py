@@ -1,4 +1,4 @@
-"""videos.py — mp4 files of an agent's play, with the acting column and the game score drawn on every frame.
+"""evaluation/videos.py — mp4 files of an agent's play, with the acting column and the game score drawn on every frame.
 
 Used by `evaluate_memento_buffer.py --capture-video N` (CleanRL's --capture-video habit: the first N episodes).
 A frame is what the agent sees: the newest frame of the Atari stack (84x84 grayscale, shown 2x) or the MinAtar

@@ -1,4 +1,4 @@
-"""gym_env.py — the fallback for gymnasium ids with 1-D observations (CartPole-v1): plain envs stepped in-process,
+"""games/gym_env.py — the fallback for gymnasium ids with 1-D observations (CartPole-v1): plain envs stepped in-process,
 with the step/info contract of the game backends but no clone/restore (so no Memento buffer). For tests and quick
 checks of the trainer; make_vector_env (game_backends.py) picks it for any id that is neither Atari nor MinAtar.
 """

@@ -1,7 +1,7 @@
-"""pipeline_commands.py — what each stage of a pipeline runs: the checkpoints chosen from earlier results (the best
-base by its selection games, the chain's Memento-PNN seed), the budget of a context, every stage's command line, and
-the files it reads and writes (their sha256 go into pipeline.json). p: the pipeline (pipeline.Pipeline): its args,
-folder and record.
+"""protocol/pipeline_commands.py — what each stage of a pipeline runs: the checkpoints chosen from earlier results
+(the best base by its selection games, the chain's Memento-PNN seed), the budget of a context, every stage's command
+line, and the files it reads and writes (their sha256 go into pipeline.json). p: the pipeline (pipeline.Pipeline):
+its args, folder and record.
 """
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ from __future__ import annotations
 import json
 import shlex
 
-from pipeline_plan import (EVALUATOR, FRESH_AGENTS, PNN_TOOL, PROBE, SELECTOR, STACKED_AGENTS, TRAIN_OUTPUTS, TRAINER,
-                           NoPlateauError,
-                           PipelineError, Stage, buffer_path, chain_stages, given_flags, read_train_state, select_name,
-                           selection_path, sha256, stacked_checkpoint, train_name, whole_game_output)
+from protocol.pipeline_plan import (EVALUATOR, FRESH_AGENTS, PNN_TOOL, PROBE, SELECTOR, STACKED_AGENTS, TRAIN_OUTPUTS,
+                                    TRAINER, NoPlateauError, PipelineError, Stage, buffer_path, chain_stages,
+                                    given_flags, read_train_state, select_name, selection_path, sha256,
+                                    stacked_checkpoint, train_name, whole_game_output)
 
 
 class StageCommands:

@@ -1,5 +1,5 @@
-"""stage_jobs.py — one pipeline stage as a submitit job (pipeline.py --launcher submitit-local | slurm): its resources,
-its submission, its state, stopping it, and what it ended with.
+"""protocol/stage_jobs.py — one pipeline stage as a submitit job (pipeline.py --launcher submitit-local | slurm): its
+resources, its submission, its state, stopping it, and what it ended with.
 
 The job runs `run_stage`: the stage's command in the pipeline folder with its output appended to logs/<stage>.log; it
 returns the command's exit code and the signals the job got. submitit keeps its own files (the pickled call, the
@@ -66,9 +66,9 @@ def eval_resources() -> Resources:
 
 def check_resources(flag: str, res: Resources, max_gpus: int | None = None) -> str | None:
     """None if the resources are usable, else a one-line description of the first field that is not."""
-    if res.time_min < 1 or res.cpus < 1 or res.gpus < 0:
-        return (f"{flag}.time-min {res.time_min} / {flag}.cpus {res.cpus} / {flag}.gpus {res.gpus}: expected >= 1 / "
-                f">= 1 / >= 0")
+    for name, least in (("time_min", 1), ("cpus", 1), ("gpus", 0)):  # the flag that is wrong, alone
+        if getattr(res, name) < least:
+            return f"{flag}.{name.replace('_', '-')} {getattr(res, name)}: expected >= {least}"
     if max_gpus is not None and res.gpus > max_gpus:
         return f"{flag}.gpus {res.gpus}: expected at most {max_gpus} (these stages run in one process)"
     if res.mem is not None and not re.fullmatch(r"[1-9][0-9]*[KMGT]?", res.mem):

@@ -1,4 +1,4 @@
-"""column_selector.py — which PNN column acts, step by step, when a Memento-PNN agent plays a whole game.
+"""evaluation/column_selector.py — which PNN column acts, step by step, when a Memento-PNN agent plays a whole game.
 
 Thesis Sec. 5.2: "a task discrimination method is needed in order to know, at what time / environment state which
 column of the PNN model must be active"; Sec. 4.2.3 and App. D suggest that a linear learner could separate the
@@ -15,7 +15,7 @@ used per step by evaluate_memento_buffer.py (`--policy score|learned`):
 The probe is trained by this file's own command, from observations of each column's own context: column 1 playing
 from game starts, column k playing from states of buffer k-1 (the buffer it was trained on):
 
-    python column_selector.py --checkpoint runs/c3/best.pt --buffers runs/c1/buffer.npz runs/c2/buffer.npz \
+    python -m evaluation.column_selector --checkpoint runs/c3/best.pt --buffers runs/c1/buffer.npz runs/c2/buffer.npz \
         --output runs/c3/selector.pt
 
 It writes the probe with its provenance (checkpoint and buffers by sha256) and prints its held-out accuracy (on
@@ -30,13 +30,17 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+if not __package__:  # run by path (as pipeline.py's stage commands do): import the project from its root
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # waiting OpenMP threads sleep, not spin: shared cores (issue 40)
 
 import numpy as np
 import torch
 import tyro
 
-from game_backends import env_info_for, make_vector_env
+from cli.sections import check_numbers
+from games.game_backends import env_info_for, make_vector_env
 from memento_env import MementoBuffer, atomic_write, sha256_file
 from pnn import PNN, load_checkpoint
 
@@ -159,7 +163,7 @@ def collection_seeds(provenance: dict) -> set[int]:
 def load_probe(path: str | Path, checkpoint_sha256: str) -> dict:
     path = Path(path)
     if not path.is_file():
-        raise SelectorError(f"{path}: selector file not found (train one with column_selector.py)")
+        raise SelectorError(f"{path}: selector file not found (train one with python -m evaluation.column_selector)")
     try:
         probe = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for foreign files
@@ -306,8 +310,13 @@ def train_selector(args: Args) -> dict:
 
 
 if __name__ == "__main__":
+    args = tyro.cli(Args, description=__doc__.split("\n\n")[0])
+    check_numbers(args, {"episodes_per_context": (1, None, True), "max_steps_per_episode": (1, None, True),
+                         "num_envs": (1, None, True), "epsilon": (0, 1, True), "held_out_fraction": (0, 0.9, False),
+                         "max_episode_frames": (1, None, True), "seed": (0, None, True),
+                         "torch_threads": (0, None, True), "epochs": (1, None, True)})
     try:
-        train_selector(tyro.cli(Args, description=__doc__.split("\n\n")[0]))
+        train_selector(args)
     except ValueError as e:
         raise SystemExit(f"error: {' '.join(str(e).split())}")
     sys.exit(0)

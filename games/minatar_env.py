@@ -1,5 +1,5 @@
-"""minatar_env.py — the MinAtar backend (Young & Tian 2019): `MinAtar/<Game>-v1` ids (minimal action set; `-v0` all
-6 actions), stepped in-process.
+"""games/minatar_env.py — the MinAtar backend (Young & Tian 2019): `MinAtar/<Game>-v1` ids (minimal action set; `-v0`
+all 6 actions), stepped in-process.
 
 A 10x10 game steps ~10^5 times a second, so worker processes and pipes would cost more than the game. A game's state
 is cloned as JSON (no pickle), its RandomState included, so a restored state replays exactly (the fidelity check);

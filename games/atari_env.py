@@ -1,4 +1,4 @@
-"""atari_env.py — the Atari backend: ale-py `*NoFrameskip-v4` ids with the deepmind stack, in worker processes.
+"""games/atari_env.py — the Atari backend: ale-py `*NoFrameskip-v4` ids with the deepmind stack, in worker processes.
 
 Each worker process drives several `ale_py.ALEInterface`s (a `_Block`) and writes observations straight into shared
 memory; the parent (`MementoAtariVectorEnv`) sends commands over pipes. The deepmind stack is SB3's: NoopReset,
@@ -36,7 +36,7 @@ from memento_env import (ATARI_SUFFIX, FRAME_CAP_COUNTS, EnvError, Episode, Meme
 
 SCREEN_SIZE = 84  # WarpFrame
 FRAME_STACK = 4  # FrameStack
-_HERE = os.path.dirname(os.path.abspath(__file__))
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # where `games` is a package
 ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)  # no banner per emulator
 
 
@@ -439,9 +439,9 @@ def _worker_main(conn, lo: int, hi: int, cfg: _Config, shared: dict, memento: di
 def _bare_main():
     """Spawned workers would re-import the parent's __main__ script (and so torch); hide it while starting."""
     main = sys.modules.get("__main__")
-    added = _HERE not in sys.path
+    added = _ROOT not in sys.path
     if added:
-        sys.path.append(_HERE)  # so the child can import this module by name
+        sys.path.append(_ROOT)  # so the child can import this module (games.atari_env) by name
     sys.modules["__main__"] = types.ModuleType("__main__")
     try:
         yield
@@ -449,7 +449,7 @@ def _bare_main():
         if main is not None:
             sys.modules["__main__"] = main
         if added:
-            sys.path.remove(_HERE)
+            sys.path.remove(_ROOT)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
-"""game_backends.py — the one seam between the code and the games: which backend an env id names, and the functions
-that ask it (make_vector_env, env_info_for, observation_shape, check_restore_fidelity).
+"""games/game_backends.py — the one seam between the code and the games: which backend an env id names, and the
+functions that ask it (make_vector_env, env_info_for, observation_shape, check_restore_fidelity).
 
     Atari `<Game>NoFrameskip-v4`  atari_env.py    ale-py, the deepmind stack, emulators in worker processes
     `MinAtar/<Game>-v1`           minatar_env.py  the five MinAtar games, in-process
@@ -20,10 +20,10 @@ from memento_env import ATARI_SUFFIX, EnvError, is_atari_id, is_minatar_id
 def backend_of(env_id: str):
     """The module of a clonable game's backend, imported on first use (an Atari id loads ale-py)."""
     if is_minatar_id(env_id):
-        import minatar_env
+        from games import minatar_env
 
         return minatar_env
-    import atari_env  # any other id: atari_spec refuses it with the one-line error of a bad Atari id
+    from games import atari_env  # any other id: atari_spec refuses it with the one-line error of a bad Atari id
 
     return atari_env
 
@@ -68,13 +68,13 @@ def make_vector_env(env_id: str, num_envs: int, seed: int, *, memento_buffer: st
     repeat_action_probability (Atari): sticky actions per emulator frame (v4: 0; Machado et al. 2018: 0.25).
     """
     if is_minatar_id(env_id):
-        from minatar_env import MinAtarVectorEnv
+        from games.minatar_env import MinAtarVectorEnv
 
         return MinAtarVectorEnv(env_id, num_envs, seed, memento_buffer=memento_buffer, clip_rewards=clip_rewards,
                                 max_episode_frames=max_episode_frames, sticky_action_prob=sticky_action_prob,
                                 difficulty_ramping=difficulty_ramping)
     if is_atari_id(env_id):
-        from atari_env import MementoAtariVectorEnv
+        from games.atari_env import MementoAtariVectorEnv
 
         return MementoAtariVectorEnv(env_id, num_envs, seed, memento_buffer=memento_buffer,
                                      episodic_life=episodic_life, clip_rewards=clip_rewards,
@@ -85,7 +85,7 @@ def make_vector_env(env_id: str, num_envs: int, seed: int, *, memento_buffer: st
     if memento_buffer is not None:
         raise EnvError(f"env id {env_id!r}: a Memento buffer needs an Atari '<Game>{ATARI_SUFFIX}' or a "
                        f"'MinAtar/<Game>-v1' id")
-    from gym_env import GymVectorEnv
+    from games.gym_env import GymVectorEnv
 
     # CartPole has no reward to clip (all +1); clip_rewards is honoured anyway for symmetry
     return GymVectorEnv(env_id, num_envs, seed, clip_rewards=clip_rewards)

@@ -1,6 +1,6 @@
-"""preregistration.py — a replicate experiment's plan, fixed before it runs: the game and the design flags, the base
-seeds in the order they are tried and the stopping rule, the agents, the primary and secondary contrasts, the test,
-the correction, alpha, the exclusion rule and what we expect. A TOML file (read with the stdlib's tomllib):
+"""protocol/preregistration.py — a replicate experiment's plan, fixed before it runs: the game and the design flags,
+the base seeds in the order they are tried and the stopping rule, the agents, the primary and secondary contrasts,
+the test, the correction, alpha, the exclusion rule and what we expect. A TOML file (read with the stdlib's tomllib):
 
     expectation = '''Memento-PNN above the capacity-matched fresh network: the laterals transfer the base's
     features to the plateau states (Breakout K = 2 at 1.0x: +1.95, t [-2.39, +6.29] over 5 bases).'''
@@ -50,7 +50,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline_plan import BASELINE_AGENTS
+from protocol.pipeline_plan import BASELINE_AGENTS
 
 TEST = "sign-flip exact paired over bases"
 CORRECTION = "holm"

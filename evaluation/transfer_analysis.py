@@ -1,8 +1,8 @@
-"""transfer_analysis.py — analyze.py's second study (Sec. 5.2, Rusu et al. 2016 Sec. 3): does the newest column
-use what the older ones learned? Per column and hidden layer the Average Fisher Sensitivity (AFS) and the Average
-Perturbation Sensitivity (APS) with the last column's policy acting in its own context, the adapters' alphas over
-training, and their tables (transfer.json, transfer.png, alphas.png, analysis.md's transfer part). args: analyze.py's
-Args.
+"""evaluation/transfer_analysis.py — analyze.py's second study (Sec. 5.2, Rusu et al. 2016 Sec. 3): does the newest
+column use what the older ones learned? Per column and hidden layer the Average Fisher Sensitivity (AFS) and the
+Average Perturbation Sensitivity (APS) with the last column's policy acting in its own context, the adapters' alphas
+over training, and their tables (transfer.json, transfer.png, alphas.png, analysis.md's transfer part). args:
+analyze.py's Args.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from analysis_games import Agent, FixedColumn, estimate, fmt_ci, play_games, save_figure
+from evaluation.analysis_games import Agent, FixedColumn, estimate, fmt_ci, play_games, save_figure
 from memento_env import MementoBuffer
 from pnn import MINATAR_CONV_LAYERS, PNN
 
@@ -380,8 +380,28 @@ def transfer_md(t: dict, args) -> list[str]:
     return lines
 
 
-def reading_transfer(t: dict, args) -> list[str]:
+def trained_vs_untrained(t: dict) -> list[str]:
+    """Per random_column_pnn checkpoint with its Memento-PNN twin (the same run name but the mode): the earlier column's
+    AFS per layer in both. The twins differ only in whether the frozen column learned (issue 39), so a larger share
+    in Memento-PNN's is what the laterals reading the base's knowledge would look like."""
+    by_run = {res["run"]: res for res in t["checkpoints"]}
     out = []
+    for res in t["checkpoints"]:
+        twin = by_run.get(res["run"].replace("random_column_pnn", "memento_pnn"))
+        if res["mode"] != "random_column_pnn" or twin is None or twin["num_columns"] != res["num_columns"]:
+            continue
+        def share(r: dict, layer: str) -> str:
+            row = next(x for x in r["rows"] if x["layer"] == layer and x["column"] == 1)
+            return fmt_ci(row["afs"], row["afs_ci"], 2)
+        layers = [name for name in res["layers"] if name in twin["layers"]]
+        out.append(f"Column 1's AFS share, trained base column ({twin['run']}) against the same column untrained "
+                   f"({res['run']}): " + "; ".join(f"{name} {share(twin, name)} vs {share(res, name)}"
+                                                   for name in layers) + ".")
+    return out
+
+
+def reading_transfer(t: dict, args) -> list[str]:
+    out = trained_vs_untrained(t)
     for res in t["checkpoints"]:
         k = res["num_columns"]
         old = [r for r in res["rows"] if r["column"] < k and r["afs"] is not None]

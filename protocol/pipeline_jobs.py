@@ -1,4 +1,4 @@
-"""pipeline_jobs.py — a pipeline's stages as submitit jobs (pipeline.py --launcher submitit-local / slurm,
+"""protocol/pipeline_jobs.py — a pipeline's stages as submitit jobs (pipeline.py --launcher submitit-local / slurm,
 stage_jobs.py): their resources, submission, the logs echoed here, a time-limit resubmission, and the loop that waits
 for them. p: the pipeline (pipeline.Pipeline), which decides what each stage runs and keeps the record.
 """
@@ -12,9 +12,9 @@ import sys
 import time
 from pathlib import Path
 
-import pipeline_summary
-import stage_jobs
-from pipeline_plan import Stage, now, read_train_state, training_finished
+from protocol import pipeline_summary
+from protocol import stage_jobs
+from protocol.pipeline_plan import Stage, now, read_train_state, training_finished
 
 
 class JobRunner:

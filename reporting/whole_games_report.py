@@ -1,7 +1,7 @@
-"""whole_games_report.py — report.py's whole-game part: whole_games.json (pipeline.py) read and checked field by
-field, each agent's mean and IQM with CIs that resample seeds and game indices together, the paired differences and
-P(X > Y) of Memento-PNN against its controls, and whole_games.md, headline.json and whole_games.png from them. Also
-the number and name formats report.py shares.
+"""reporting/whole_games_report.py — report.py's whole-game part: whole_games.json (pipeline.py) read and checked
+field by field, each agent's mean and IQM with CIs that resample seeds and game indices together, the paired
+differences and P(X > Y) of Memento-PNN against its controls, and whole_games.md, headline.json and whole_games.png
+from them. Also the number and name formats report.py shares.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-import stats
 from memento_env import atomic_write
+from reporting import stats
 
 
 class WholeGamesError(ValueError):
@@ -223,19 +223,24 @@ def draw_means_and_ecdfs(left, right, rows: list[tuple], unit: str) -> None:
     """rows: (name, tick label, [mean, low, high], the unit means, every game score), the first drawn on top. Left:
     each mean with its 95% CI, red ticks at its units' means (seeds or bases); right: the ECDF of its game scores
     (a handful of integer scores stays readable, unlike a box)."""
+    import matplotlib.pyplot as plt
+
+    colours, dashes = plt.get_cmap("tab10"), ("-", "--", "-.", ":")
     for i, (name, _, mean, units, scores) in enumerate(rows):
         y = len(rows) - 1 - i
         left.errorbar(mean[0], y, xerr=[[mean[0] - mean[1]], [mean[2] - mean[0]]], fmt="o", color="black", capsize=4)
         left.plot(units, [y] * len(units), "|", color="tab:red", ms=12)
         ordered = np.sort(np.asarray(scores, float))
-        right.step(ordered, np.arange(1, ordered.size + 1) / ordered.size, where="post", label=name)
+        ours = name == "memento_pnn_score"  # the agent under test stands out among up to ten curves
+        right.step(ordered, np.arange(1, ordered.size + 1) / ordered.size, where="post", label=name,
+                   color=colours(i % 10), ls=dashes[i % len(dashes)], lw=2.2 if ours else 1.1, alpha=1 if ours else 0.8)
     left.set_yticks(range(len(rows)), [r[1] for r in rows][::-1])
     left.set_xlabel(f"mean game score (95% CI; red ticks: {unit} means)")
     left.grid(alpha=0.3, axis="x")
     right.set_xlabel("game score")
     right.set_ylabel("fraction of games <= score")
     right.set_title(f"ECDF of the games ({unit}s pooled)", fontsize=10)
-    right.legend(fontsize=7, loc="lower right")
+    right.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)  # beside, not over, them
 
 
 def plot_whole_games(path: Path, items: list[tuple[str, dict, dict]]) -> None:
@@ -247,7 +252,7 @@ def plot_whole_games(path: Path, items: list[tuple[str, dict, dict]]) -> None:
     import matplotlib.pyplot as plt
 
     height = 1.6 + 0.45 * max(len(h["agents"]) for _, _, h in items)
-    fig, axes = plt.subplots(len(items), 2, figsize=(13, height * len(items)), squeeze=False)
+    fig, axes = plt.subplots(len(items), 2, figsize=(15, height * len(items)), squeeze=False)
     for (left, right), (label, data, h) in zip(axes, items):
         rows = []
         for n, a in h["agents"].items():

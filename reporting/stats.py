@@ -1,6 +1,6 @@
-"""stats.py — the statistics every table of report.py and replicates.py uses: mean, IQM, bootstrap CIs over runs
-and games, paired differences, a t-interval over replicates, two probabilities of improvement, and over bases the
-exact sign-flip test, Holm's correction, the IQM over runs and the paired P(X > Y).
+"""reporting/stats.py — the statistics every table of report.py and replicates.py uses: mean, IQM, bootstrap CIs over
+runs and games, paired differences, a t-interval over replicates, two probabilities of improvement, and over bases
+the exact sign-flip test, Holm's correction, the IQM over runs and the paired P(X > Y).
 
 The definitions are rliable's (Agarwal et al. 2021, "Deep RL at the edge of the statistical precipice"), written out
 here with numpy because rliable 1.2.0 cannot be used in this environment: its dependency arch 7.2 fails to
@@ -23,8 +23,8 @@ per-game scores (one score per run is an array of length 1). Every statistic is 
     run_probability_of_improvement: rliable's, over runs: P(mean of a run of X > mean of a run of Y).
   - std over seeds: ddof 1; None (shown as "—") for n = 1.
 
-Coverage of the 95% CI of the mean, measured by `python stats.py` (2026-12-20, 400 repeats each, 400 resamples;
-synthetic runs that share 200 games: score[r, g] = run_sd N_r + game_sd N_g + noise_sd N_rg, true mean 0):
+Coverage of the 95% CI of the mean, measured by `python -m reporting.stats` (2026-12-20, 400 repeats each, 400
+resamples; synthetic runs that share 200 games: score[r, g] = run_sd N_r + game_sd N_g + noise_sd N_rg, true mean 0):
 
     runs  run sd  game sd  noise sd | shared bootstrap  independent bootstrap  t over run means
        5    0.00     1.00      0.00 |            0.943                  0.627             0.000 (identical runs)
@@ -52,8 +52,8 @@ Over bases (one number per base: its mean, or the mean of a paired difference; r
   - paired_probability_of_improvement: the fraction of bases where X's base mean exceeds Y's (ties 1/2), with a
     bootstrap CI over bases (the same bases drawn for both).
 
-The sign-flip test under the null and under a shift, measured by `python stats.py sign-flip` (2026-12-21, 10,000
-simulated experiments per row, alpha 0.05 two-sided; rejection rate, t-test over bases beside it):
+The sign-flip test under the null and under a shift, measured by `python -m reporting.stats sign-flip` (2026-12-21,
+10,000 simulated experiments per row, alpha 0.05 two-sided; rejection rate, t-test over bases beside it):
 
     bases  noise shift   min p exact size sign-flip t-test
         5 normal   0.0  0.0625     0.0000     0.000  0.046
@@ -437,7 +437,7 @@ if __name__ == "__main__":
 
     which = sys.argv[1] if len(sys.argv) > 1 else "all"
     if which not in ("all", "coverage", "sign-flip"):
-        raise SystemExit(f"error: python stats.py [coverage | sign-flip], got {which!r}")
+        raise SystemExit(f"error: python -m reporting.stats [coverage | sign-flip], got {which!r}")
     if which in ("all", "sign-flip"):
         print("sign-flip test over bases, alpha 0.05 two-sided: rejection rate of 10,000 simulated experiments "
               "(d_i = shift + symmetric noise of scale 1; shift 0: false positives, > 0: power; exact size: the "

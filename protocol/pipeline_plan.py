@@ -1,6 +1,7 @@
-"""pipeline_plan.py — what pipeline.py runs, before it runs anything: its flags (Args), the stages of the protocol and
-their names and files (plan_stages), the checks of the flags, and the files a pipeline keeps (pipeline.json and its
-helpers). pipeline.py (one game) and sweep.py (several pipelines side by side) both build on it; it imports neither.
+"""protocol/pipeline_plan.py — what pipeline.py runs, before it runs anything: its flags (Args), the stages of the
+protocol and their names and files (plan_stages), the checks of the flags, and the files a pipeline keeps
+(pipeline.json and its helpers). pipeline.py (one game) and sweep.py (several pipelines side by side) both build on
+it; it imports neither.
 """
 
 from __future__ import annotations
@@ -21,23 +22,25 @@ from typing import Literal
 
 import tyro
 
-import stage_jobs
 from memento_env import is_atari_id
+from protocol import stage_jobs
 
-ROOT = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parents[1]  # the repository: the entry scripts, and the folders below it
 TRAINER = ROOT / "ppo_pnn_memento.py"
 EVALUATOR = ROOT / "evaluate_memento_buffer.py"
-SELECTOR = ROOT / "select_checkpoint.py"
-PROBE = ROOT / "column_selector.py"
+SELECTOR = ROOT / "protocol" / "select_checkpoint.py"
+PROBE = ROOT / "evaluation" / "column_selector.py"
 PNN_TOOL = ROOT / "pnn.py"
 REPORT = ROOT / "report.py"
 FORMAT_VERSION = 1
 # the code a stage runs: pipeline.json records each file's sha256 (with the git commit) beside its results
-CODE_FILES = ("pipeline.py", "ppo_pnn_memento.py", "evaluate_memento_buffer.py", "select_checkpoint.py",
-              "column_selector.py", "memento_env.py", "atari_env.py", "minatar_env.py", "gym_env.py", "ranks.py",
-              "pnn.py", "stats.py", "report.py", "stage_jobs.py", "sweep.py", "plateau.py", "run_bookkeeping.py",
-              "replicates.py", "pipeline_plan.py", "pipeline_commands.py", "pipeline_jobs.py", "pipeline_summary.py",
-              "game_backends.py", "buffer_summary.py", "whole_games_report.py", "preregistration.py")
+CODE_FILES = ("pipeline.py", "ppo_pnn_memento.py", "evaluate_memento_buffer.py", "memento_env.py", "pnn.py",
+              "report.py", "replicates.py", "protocol/select_checkpoint.py", "evaluation/column_selector.py",
+              "evaluation/buffer_summary.py", "games/atari_env.py", "games/minatar_env.py", "games/gym_env.py",
+              "games/game_backends.py", "training/ranks.py", "training/plateau.py", "training/run_bookkeeping.py",
+              "reporting/stats.py", "reporting/whole_games_report.py", "protocol/stage_jobs.py", "protocol/sweep.py",
+              "protocol/pipeline_plan.py", "protocol/pipeline_commands.py", "protocol/pipeline_jobs.py",
+              "protocol/pipeline_summary.py", "protocol/preregistration.py", "cli/sections.py")
 # the agents of the whole-game test, in table order (report.py's names)
 WHOLE_GAME_AGENTS = ("base_checkpoint", "base_final", "memento", "memento_score", "pnn_normal", "memento_pnn_score",
                      "memento_pnn_learned", "fresh_memento_score", "fresh_memento_wide_score",
@@ -482,13 +485,13 @@ def given_flags(flags: str) -> list[str]:
 def check_stage_flags(args: Args) -> None:
     """The game id and every stage's extra flags parse, before anything is written (a typo fails here, not after a
     folder and a trainer were started)."""
-    import game_backends
+    from games import game_backends
 
     try:
         game_backends.env_info_for(args.env_id)
     except ValueError as e:
         raise PipelineError(f"--env-id {args.env_id}: {' '.join(str(e).split())}") from None
-    import column_selector
+    from evaluation import column_selector
     import evaluate_memento_buffer
     import ppo_pnn_memento
 
@@ -539,19 +542,20 @@ HELP_SECTIONS = {"env_id": ("protocol", "The protocol (Sec. 3.3.1): game, contex
                  "out": ("run", "Where and how the stages run"),
                  "launcher": ("jobs", "Stages as submitit jobs (--launcher); their resources: the two groups below"),
                  "env_ids": ("sweep", "Several pipelines side by side (sweep.py)")}
-HELP_UNSET = {"out": "runs/<env>__pipeline__<unix time>"}
-METAVARS = {"out": "PATH", "train_args": "'FLAGS'", "context_train_args": "'FLAGS'", "eval_args": "'FLAGS'",
+HELP_UNSET = {"out": "runs/<env>__pipeline__<unix time>", "env_ids": "none: one pipeline, of --env-id",
+              "preregistration": "none"}
+METAVARS = {"out": "PATH", "preregistration": "FILE", "train_args": "'FLAGS'", "context_train_args": "'FLAGS'", "eval_args": "'FLAGS'",
             "whole_game_args": "'FLAGS'", "probe_args": "'FLAGS'", "env_id": "ID", "env_ids": "ID [ID ...]"}
 
 
 def parse_args(argv: list[str] | None, description: str) -> Args:
     """The command line as checked Args (PipelineError: a one-line error), for pipeline.py and sweep.py alike."""
-    import cli
+    from cli.sections import flatten, sectioned
 
     given = sys.argv[1:] if argv is None else argv
     check_flag_values(given)
-    parsed = tyro.cli(cli.sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS), args=argv, description=description)
-    args = Args(**cli.flatten(parsed))
+    parsed = tyro.cli(sectioned(Args, HELP_SECTIONS, HELP_UNSET, METAVARS), args=argv, description=description)
+    args = Args(**flatten(parsed))
     if args.env_ids and any(a == "--env-id" or a.startswith("--env-id=") for a in given):
         raise PipelineError(f"--env-id {args.env_id} with --env-ids: expected one of them (--env-ids runs one "
                             f"pipeline per game it names)")

@@ -1,10 +1,10 @@
-"""sweep.py — several pipelines as one command, side by side: one per game (pipeline.py --env-ids A B C, in
+"""protocol/sweep.py — several pipelines as one command, side by side: one per game (pipeline.py --env-ids A B C, in
 <out>/<game>, then report.py over <out> writes one combined table), or one per base seed (pipeline.py --replicates
 --base-seeds 1 2 3 4 5, in <out>/base_s<seed>: bases as replicates, then replicates.py <out> reports them).
 
     python pipeline.py --env-ids AsterixNoFrameskip-v4 PhoenixNoFrameskip-v4 --contexts 3 --base-seeds 1 2 3 \
         --seeds 1 2 3 --baselines --launcher slurm --parallel 64 --out runs/thesis
-    python sweep.py --env-ids ...   # the same: pipeline.py's flags
+    python -m protocol.sweep --env-ids ... # the same: pipeline.py's flags
 
 <out>/sweep.json (replicates_sweep.json) records each game (replicate): its folder, its pipeline's command and how it ended
 (a replicate whose base did not plateau: "left_out"; a sweep of replicates none of which is left exits 3). Rerunning
@@ -30,8 +30,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import pipeline_plan as plan
-import preregistration
+if not __package__:  # run by path (as pipeline.py's stage commands do): import the project from its root
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+from protocol import pipeline_plan as plan
+from protocol import preregistration
 
 FORMAT_VERSION = 1
 SWEEP_ONLY = ("env_ids", "games_at_once", "out", "env_id", "replicates")  # set per game, never passed through
@@ -295,7 +298,7 @@ def finish_sweep(args: plan.Args, out: Path, folders: dict[str, Path], record: d
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python sweep.py --env-ids ...` or `--replicates ...`: the same as pipeline.py with those flags."""
+    """`python -m protocol.sweep --env-ids ...` or `--replicates ...`: the same as pipeline.py with those flags."""
     try:
         args = plan.parse_args(argv, __doc__.split("\n\n")[0])
         if not (args.env_ids or args.replicates):

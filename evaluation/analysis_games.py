@@ -1,6 +1,7 @@
-"""analysis_games.py — what analyze.py's two studies share: the agents they analyse (each K-column checkpoint with
-the buffers its columns trained on, found from a pipeline or run folders), whole games played with one env and
-its own random streams per game, the percentile bootstrap over games, and the figure writer. args: analyze.py's Args.
+"""evaluation/analysis_games.py — what analyze.py's two studies share: the agents they analyse (each K-column
+checkpoint with the buffers its columns trained on, found from a pipeline or run folders), whole games played with
+one env and its own random streams per game, the percentile bootstrap over games, and the figure writer. args:
+analyze.py's Args.
 """
 
 from __future__ import annotations
@@ -14,12 +15,12 @@ from typing import Callable
 import numpy as np
 import torch
 
-import column_selector as cs
-from game_backends import env_info_for, make_vector_env
+from evaluation import column_selector as cs
+from games.game_backends import env_info_for, make_vector_env
 from memento_env import MementoBuffer, atomic_write, sha256_file
 from pnn import PNN, load_checkpoint
 
-NEW_COLUMN_MODES = ("memento_pnn", "pnn_normal")  # trainer modes whose checkpoint's last column reads earlier ones
+NEW_COLUMN_MODES = ("memento_pnn", "pnn_normal", "random_column_pnn")  # a last column that reads earlier ones
 
 
 class AnalysisError(ValueError):

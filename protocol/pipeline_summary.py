@@ -1,6 +1,6 @@
-"""pipeline_summary.py — how a pipeline ends: the summary of its stages, whole_games.json (per context) from the
-whole-game stages, and the headline (each agent's whole-game mean, the paired differences, what the budget shows).
-p: the pipeline (pipeline.Pipeline).
+"""protocol/pipeline_summary.py — how a pipeline ends: the summary of its stages, whole_games.json (per context) from
+the whole-game stages, and the headline (each agent's whole-game mean, the paired differences, what the budget
+shows). p: the pipeline (pipeline.Pipeline).
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline_plan import (REPORT, WHOLE_GAME_AGENTS, Stage, read_train_state, train_name, whole_game_output,
-                           whole_games_json, write_json_atomic)
+from protocol.pipeline_plan import (REPORT, WHOLE_GAME_AGENTS, Stage, read_train_state, train_name, whole_game_output,
+                                    whole_games_json, write_json_atomic)
 
 
 def whole_game_stages(p) -> list[Stage]:
@@ -110,7 +110,8 @@ def print_headline(p) -> None:
     against the controls, the best agent, the wall time, and what a budget of this size can show."""
     source = json.loads((p.out / "headline.json").read_text())["sources"][0]
     agents = source["agents"]
-    print("\nheadline (whole games from the real start, mean [95% CI], every seed on the same games):", flush=True)
+    print(f"\nheadline (whole games from the real start, mean [95% CI], every seed on the same games; what each "
+          f"agent is: the legend of {p.out / 'whole_games.md'}):", flush=True)
     for name, a in agents.items():
         low, high = a["mean"]["ci95"]
         print(f"  {name:24s} {a['mean']['value']:7.2f} [{low:.2f}, {high:.2f}]  ({a['n_seeds']} seed(s) x "

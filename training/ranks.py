@@ -1,4 +1,4 @@
-"""ranks.py — the trainer's torchrun seam: this process's place among the ranks, and the collectives it joins.
+"""training/ranks.py — the trainer's torchrun seam: this process's place among the ranks, and the collectives it joins.
 
 Under torchrun (torchrun --nproc-per-node G ppo_pnn_memento.py ...) each of the G processes steps num_envs / G of
 the envs, and these functions keep the ranks in step: the same minibatch gradient, the same advantage statistics,

@@ -1,6 +1,6 @@
-"""buffer_summary.py — the <stem>.summary.json beside every buffer evaluate_memento_buffer.py writes: its keys, how
-they follow from the buffer provenance's per-episode table (so a merge of shards rebuilds them), and the lines the
-evaluator prints from them.
+"""evaluation/buffer_summary.py — the <stem>.summary.json beside every buffer evaluate_memento_buffer.py writes: its
+keys, how they follow from the buffer provenance's per-episode table (so a merge of shards rebuilds them), and the
+lines the evaluator prints from them.
 """
 
 from __future__ import annotations

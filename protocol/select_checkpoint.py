@@ -1,7 +1,7 @@
-"""select_checkpoint.py — which checkpoint of a training run goes on (stage 1's "the checkpoint at the peak", Sec.
-3.3.1), chosen by an independent evaluation instead of the maximum of a noisy training curve.
+"""protocol/select_checkpoint.py — which checkpoint of a training run goes on (stage 1's "the checkpoint at the
+peak", Sec. 3.3.1), chosen by an independent evaluation instead of the maximum of a noisy training curve.
 
-    python select_checkpoint.py --run runs/c1_base_s1 --episodes 100 --seed 100 --output selections/c1_base_s1.json
+    python -m protocol.select_checkpoint --run runs/c1_base_s1 --episodes 100 --seed 100 --output selections/c1_base_s1.json
 
 The candidates are the run's best.pt (the earliest maximum of its moving-average training score), its latest.pt
 and every checkpoint the trainer kept in candidates/ (one per plateau window), one per global step. Each is
@@ -20,12 +20,16 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+if not __package__:  # run by path (as pipeline.py's stage commands do): import the project from its root
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
 import tyro
 
+from cli.sections import check_numbers
 import evaluate_memento_buffer as evaluator
-import stats
 from memento_env import atomic_write, sha256_file
 from pnn import load_checkpoint
+from reporting import stats
 
 
 @dataclass
@@ -93,6 +97,8 @@ def select(args: Args) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(Args, args=argv, description=__doc__.split("\n\n")[0])
+    check_numbers(args, {"episodes": (1, None, True), "seed": (0, None, True), "epsilon": (0, 1, True),
+                         "num_envs": (1, None, True), "torch_threads": (0, None, True)})
     try:
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
         select(args)

@@ -1,5 +1,5 @@
-"""plateau.py — the plateau rule of Sec. 3.3.1 ("train until the score plateaus"), as the trainer applies it after
-every update (--stop-on-plateau) and as the tests and reports replay it over a finished run's games.
+"""training/plateau.py — the plateau rule of Sec. 3.3.1 ("train until the score plateaus"), as the trainer applies it
+after every update (--stop-on-plateau) and as the tests and reports replay it over a finished run's games.
 
 At each multiple of --plateau-window-steps agent steps the per-game scores of the window just ended (recent) are
 compared with two earlier windows, each comparison a one-sided 95% upper bound (Welch's t) of the relative

@@ -37,6 +37,11 @@ CONV_LAYERS = ((16, 8, 4, (2, 2, 2, 2)), (32, 4, 2, (1, 2, 1, 2)), (256, 11, 1, 
 # same eq. 3.1 adapter as Table 4.2's conv3 (V a 1x1 conv on the earlier columns' 16 channels).
 MINATAR_CONV_LAYERS = ((16, 3, 1, (0, 0, 0, 0)), (128, 8, 1, (0, 0, 0, 0)))
 CHECKPOINT_FORMAT_VERSION = 1
+# the adapter forms this code builds, by the name a checkpoint records in its architecture's 'adapter' field: a fork
+# that changes PNNBlock's lateral path adds its own name, so that a checkpoint of one form never loads as another
+ADAPTER_FORMS = {"eq3.1": "A_c phi(sum_t V_t:c alpha_t:c h_t): V a 1x1 conv (or linear) per earlier column, A with W's "
+                          "kernel, stride and padding, one scalar alpha per (layer, earlier column)"}
+ADAPTER_FORM = "eq3.1"  # what PNNBlock below implements; checkpoints written before the field have it too
 
 
 class CheckpointError(ValueError):
@@ -206,6 +211,7 @@ class PNN(nn.Module):
             "mlp_hidden": [int(w) for w in mlp_hidden],
             # uint8 inputs are scaled by this in the first layer: Atari frames 0..255 -> [0, 1]; MinAtar's 0/1 grid
             "input_scale": 1.0 if minatar else 1.0 / 255.0,
+            "adapter": ADAPTER_FORM,  # the lateral path's form (ADAPTER_FORMS): a loader refuses one it does not know
         }
         self.column_alpha_inits: list[float] = []  # the alpha each column's adapters started from (Sec. 3.1 sweep)
         self.column_layers: list[list] = []  # each column's layers (a capacity-matched column is wider)
@@ -357,6 +363,11 @@ class PNN(nn.Module):
         where = "checkpoint" if isinstance(checkpoint, dict) else str(checkpoint)
         ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint)
         arch = ckpt["model"]["architecture"]
+        form = arch.get("adapter", ADAPTER_FORM)  # a checkpoint from before the field: the only form there was
+        if form not in ADAPTER_FORMS:
+            raise CheckpointError(f"{where}: architecture field 'adapter' is {form!r}, expected one of "
+                                  f"{', '.join(map(repr, ADAPTER_FORMS))} (the adapter forms this code builds; a "
+                                  f"checkpoint of another form loads only with the code that wrote it)")
         for field, value in (expect or {}).items():
             found = arch.get(field)
             if (list(found) if isinstance(found, (list, tuple)) else found) != (
@@ -365,6 +376,7 @@ class PNN(nn.Module):
         model = cls(arch["obs_shape"], arch["num_actions"], 0, arch["alpha_init"], tuple(arch["mlp_hidden"]))
         model.arch["conv_layers"] = arch["conv_layers"]  # as trained, whatever this version's default
         model.arch["input_scale"] = float(arch.get("input_scale", 1.0 / 255.0))
+        model.arch["adapter"] = form
         alphas = arch.get("column_alpha_inits") or [arch["alpha_init"]] * arch["num_columns"]
         for alpha, layers in zip(alphas, arch.get("column_layers") or [None] * len(alphas)):
             model.add_column(alpha_init=alpha, layers=layers)

@@ -85,9 +85,10 @@ class Args:
     wandb_job_type: str | None = None
     """the wandb job type of this run (e.g. the stage: train_c1, train_c2)"""
     torch_threads: int = 0
-    """torch intra-op threads (0: by network size: one for MinAtar's and an MLP's small networks, which one thread
-    runs faster than two; torch's default, one per core, for Table 4.2's Atari network; idle OpenMP threads sleep
-    instead of spinning, so a shared machine keeps its speed: benchmarks/README.md, issue 40)"""
+    """torch intra-op threads (0: by network size: one for MinAtar's and an MLP's small networks, torch's default,
+    one per core, for Table 4.2's Atari network; idle OpenMP threads sleep instead of spinning, so a shared machine
+    keeps its speed; on an idle machine of your own, OMP_WAIT_POLICY=ACTIVE with 2 threads spins again:
+    docs/usage.md, issue 40)"""
 
     # Environment and stage inputs
     env_id: str | None = None

@@ -13,7 +13,8 @@ out the start-up.
 
 Backends (fixed configs, one torch thread for MinAtar as in the issue, the default threads for Atari):
 - minatar: MinAtar/Breakout-v1, 204,800 agent steps, 16 envs x 128 steps, 4 minibatches, 4 epochs, lr 2.5e-4;
-- atari: BreakoutNoFrameskip-v4, the thesis config (Table 4.1 defaults), 10,000 agent steps.
+- atari: BreakoutNoFrameskip-v4, the thesis config (Table 4.1 defaults), 10,000 agent steps;
+- minatar_default: the minatar config without --torch-threads 1, i.e. each commit's default threads.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ TRAINER_ARGS = {
                 "--torch-threads", "1"],
     "atari": ["--env-id", "BreakoutNoFrameskip-v4", "--total-timesteps", "10000"],
 }
+# the MinAtar config with each commit's own default threads (issue 40 changed the default to one thread)
+TRAINER_ARGS["minatar_default"] = TRAINER_ARGS["minatar"][:-2]
 SPS_LINE = re.compile(r"SPS (\d+)")
 
 

@@ -67,7 +67,10 @@ def run(cmd: list[str], cwd: Path) -> tuple[float, float, int]:
 
 
 def start_load(n: int) -> list[subprocess.Popen]:
-    return [subprocess.Popen([PY, "-c", "while True: pass"]) for _ in range(n)]
+    # each busy process in a session of its own, as another user's job would be: with the kernel's autogroup
+    # scheduling (sched_autogroup_enabled=1) the CPU is shared between sessions first, and the pipeline's stages run
+    # in sessions of their own, so a load in this script's session would compete with them as one job (issue 40)
+    return [subprocess.Popen([PY, "-c", "while True: pass"], start_new_session=True) for _ in range(n)]
 
 
 def stop_load(procs: list[subprocess.Popen]) -> None:

@@ -196,6 +196,26 @@ def test_bad_checkpoints_give_one_line_errors(tmp_path):
         PNN((4,), 2, 2)(vector_batch(), 3)
 
 
+def test_a_checkpoint_names_its_adapter_form_and_one_of_another_form_is_refused(tmp_path):
+    model = PNN((4,), 2, 2, seed=0)
+    save_checkpoint(tmp_path / "m.pt", model)
+    ckpt = load_checkpoint(tmp_path / "m.pt")
+    assert ckpt["model"]["architecture"]["adapter"] == "eq3.1"
+    # a fork's variant with the same parameter shapes (say a gated lateral) must not load as eq. 3.1
+    ckpt["model"]["architecture"]["adapter"] = "gated"
+    torch.save(ckpt, tmp_path / "gated.pt")
+    with pytest.raises(CheckpointError, match=r"gated\.pt: architecture field 'adapter' is 'gated', expected one of "
+                                              r"'eq3\.1'") as e:
+        PNN.from_checkpoint(tmp_path / "gated.pt")
+    assert "\n" not in str(e.value)
+    # a checkpoint written before the field existed is the one form there was, and loads as before
+    del ckpt["model"]["architecture"]["adapter"]
+    torch.save(ckpt, tmp_path / "old.pt")
+    old = PNN.from_checkpoint(tmp_path / "old.pt")
+    x = vector_batch()
+    assert torch.equal(old(x, 1)[0], model(x, 1)[0]) and old.architecture()["adapter"] == "eq3.1"
+
+
 def reference_forward(model, obs, column):
     """eq. 3.1 written plainly (ZeroPad2d, then W and A as separate layers, V per earlier column)."""
     x = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs.float()

@@ -202,8 +202,8 @@ class Pipeline:
     # ---- dry run
     def dry(self) -> None:
         print(f"# dry run: {len(self.stages)} stages, cwd of every command = {self.out}", flush=True)
-        if plateau_note(self.args):
-            print(f"# {plateau_note(self.args)}", flush=True)
+        if note := plateau_note(self.args):
+            print(f"# {note}", flush=True)
         for stage in self.stages:
             action, cmd = self.decide(stage)
             self.print_command(stage, "would skip (done)" if action == "skip" else f"would {action}", cmd)
@@ -231,8 +231,8 @@ class Pipeline:
         print(planned_steps_line(self.args, [st for st in self.stages
                                              if st.kind == "train" and self.rec(st.name)["status"] != "done"]),
               flush=True)
-        if plateau_note(self.args):
-            print(plateau_note(self.args), flush=True)
+        if note := plateau_note(self.args):
+            print(note, flush=True)
         running: dict[str, tuple[subprocess.Popen, threading.Thread, float]] = {}
         actions = self.check_done_stages()
         interrupts = []

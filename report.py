@@ -29,6 +29,8 @@ checkpoint's step, their seeds as mean ± std on a common step grid; a vertical 
 Whole games (<pipeline>/whole_games.json or --whole-games FILE): whole_games.md, headline.json and whole_games.png,
 with mean and IQM and their stratified bootstrap CIs (stats.py) and the probability of improvement.
 Runs that are still going are used as far as they are, and the report lists what is missing or incomplete.
+A committed results folder (pipeline.json without its run folders) redraws Table 4.4 and 4.5 from the rows of its
+table_4_4.json / table_4_5.json and the whole-game tables from whole_games.json; its curves need the run folders.
 """
 
 from __future__ import annotations
@@ -549,11 +551,11 @@ def fmt_span(values: list[float]) -> str:
     return fmt_steps(lo) if fmt_steps(lo) == fmt_steps(hi) else f"{fmt_steps(lo)}-{fmt_steps(hi)}"
 
 
-def window_text(runs: list[Run], final_steps: int) -> str:
-    """What the final window really is for these runs (a run shorter than --final-steps uses all of its steps)."""
-    if not runs:
+def window_text(lengths: list[int], final_steps: int) -> str:
+    """What the final window really is for runs of these lengths in agent steps (a run shorter than --final-steps
+    uses all of its steps)."""
+    if not lengths:
         return f"final {fmt_steps(final_steps)} agent steps"
-    lengths = [r.last_step for r in runs]
     if all(final_steps >= n for n in lengths):
         return (f"all {fmt_span(lengths)} agent steps of each run (each is shorter than the final window of "
                 f"{fmt_steps(final_steps)} steps)")
@@ -592,17 +594,10 @@ IMPROVEMENTS = (  # Fig. 4.2 (key, agent, reference, header); reference "checkpo
 )
 
 
-def table_4_4(sourced: list[tuple[Source, list[Group]]], final_steps: int) -> tuple[str, list[dict]]:
-    several = len(sourced) > 1
+def table_4_4(sourced: list[tuple[Source, list[Group]]], final_steps: int) -> tuple[str, list[dict], str]:
+    """Table 4.4's markdown, its rows (one per source and group) and the final window's text."""
     compared = [r for _, groups in sourced for g in groups for rs in g.agents.values() for r in rs]
-    rows, md = [], []
-    md.append(f"# Table 4.4: agent performance (mean game score over each run's {window_text(compared, final_steps)}; "
-              "mean ± std (ddof 1) over seeds, n = seeds)\n")
-    md.append("A Memento agent's gain = the same mean of its episodic return (game score minus its start state's "
-              "score): what it adds to the Memento states it starts from.\n")
-    head = "| folder " * several + "| game | context | start checkpoint (score @ step) | " + " | ".join(
-        LABEL[a] for a in AGENTS) + " |"
-    md += [head, "|---" * (head.count("|") - 1) + "|"]
+    rows = []
     for source, groups in sourced:
         for g in groups:
             ck = checkpoint_info(g, source.selection)
@@ -613,9 +608,22 @@ def table_4_4(sourced: list[tuple[Source, list[Group]]], final_steps: int) -> tu
                 improvements[key] = relative(agent_stats[agent]["mean"], reference)
             rows.append({"source": source.label, "env_id": g.env_id, "game": game_name(g.env_id),
                          "context": g.context, "checkpoint": ck, "agents": agent_stats, "improvements": improvements})
-            cells = [fmt_checkpoint(ck), *(fmt_stat(agent_stats[a], a in MEMENTO_AGENTS) for a in AGENTS)]
-            md.append(f"| {source.label} " * several + f"| {game_name(g.env_id)} | {g.context} | "
-                      + " | ".join(cells) + " |")
+    window = window_text([r.last_step for r in compared], final_steps)
+    return table_4_4_md(rows, window, several=len(sourced) > 1), rows, window
+
+
+def table_4_4_md(rows: list[dict], window: str, several: bool) -> str:
+    """Table 4.4 and Fig. 4.2's improvements from their rows (table_4_4.json): a committed folder redraws from them."""
+    md = [f"# Table 4.4: agent performance (mean game score over each run's {window}; "
+          "mean ± std (ddof 1) over seeds, n = seeds)\n",
+          "A Memento agent's gain = the same mean of its episodic return (game score minus its start state's "
+          "score): what it adds to the Memento states it starts from.\n"]
+    head = "| folder " * several + "| game | context | start checkpoint (score @ step) | " + " | ".join(
+        LABEL[a] for a in AGENTS) + " |"
+    md += [head, "|---" * (head.count("|") - 1) + "|"]
+    for row in rows:
+        cells = [fmt_checkpoint(row["checkpoint"]), *(fmt_stat(row["agents"][a], a in MEMENTO_AGENTS) for a in AGENTS)]
+        md.append(f"| {row['source']} " * several + f"| {row['game']} | {row['context']} | " + " | ".join(cells) + " |")
     md.append("\n## Fig. 4.2: relative improvement\n")
     head = "| folder " * several + "| game | context | " + " | ".join(h for *_, h in IMPROVEMENTS) + " |"
     md += [head, "|---" * (head.count("|") - 1) + "|"]
@@ -628,7 +636,7 @@ def table_4_4(sourced: list[tuple[Source, list[Group]]], final_steps: int) -> tu
     md.append("\n(agent - reference) / |reference| of the means, n = seeds of each; the checkpoint's score is a "
               "moving average of its run's training games (best.pt: the best one, train_state.best_score; another "
               "file: the one at its step), the others are final-window means.")
-    return "\n".join(md) + "\n", rows
+    return "\n".join(md) + "\n"
 
 
 @dataclass
@@ -656,15 +664,9 @@ def chains(groups: list[Group]) -> list[Chain]:
     return result
 
 
-def table_4_5(sourced: list[tuple[Source, list[Chain]]], final_steps: int) -> tuple[str, list[dict]]:
-    several = len(sourced) > 1
+def table_4_5(sourced: list[tuple[Source, list[Chain]]], final_steps: int) -> tuple[str, list[dict], str]:
     runs = [r for _, chain_list in sourced for ch in chain_list for g in ch.groups
             for r in g.agents.get("memento_pnn", [])]
-    md = ["# Table 4.5: Memento-PNN per context (context 1: the base checkpoint's best moving average of games; "
-          f"context k >= 2: mean game score over column k's {window_text(runs, final_steps)}, mean ± std (ddof 1) "
-          "over seeds, n = seeds)\n"]
-    head = "| folder " * several + "| game | context | game score | vs context k-1 |"
-    md += [head, "|---" * (head.count("|") - 1) + "|"]
     rows = []
     for source, chain_list in sourced:
         for ch in chain_list:
@@ -677,18 +679,30 @@ def table_4_5(sourced: list[tuple[Source, list[Chain]]], final_steps: int) -> tu
                                 "gain": s["gain"], "seeds": s["seeds"]})
             for prev, e in zip([None, *entries], entries):
                 e["improvement_vs_previous"] = relative(e["mean"], prev["mean"]) if prev else None
-                if e["context"] == 1:
-                    games = e["score_window_games"]
-                    score = fmt(e["mean"]) + ((f" (best {games}-game average)" if e["best"] else
-                                               f" ({games}-game average at its step)") if games else "")
-                else:
-                    score = fmt_stat(e, gain=True)
-                rel = fmt_rel(e["improvement_vs_previous"], e["n"], prev["n"]) if prev else "—"
-                md.append(f"| {source.label} " * several + f"| {game_name(ch.env_id)} | {e['context']} | {score} | "
-                          f"{rel} |")
             rows.append({"source": source.label, "env_id": ch.env_id, "game": game_name(ch.env_id),
                          "contexts": entries})
-    return "\n".join(md) + "\n", rows
+    window = window_text([r.last_step for r in runs], final_steps)
+    return table_4_5_md(rows, window, several=len(sourced) > 1), rows, window
+
+
+def table_4_5_md(rows: list[dict], window: str, several: bool) -> str:
+    """Table 4.5 from its rows (table_4_5.json)."""
+    md = ["# Table 4.5: Memento-PNN per context (context 1: the base checkpoint's best moving average of games; "
+          f"context k >= 2: mean game score over column k's {window}, mean ± std (ddof 1) over seeds, n = seeds)\n"]
+    head = "| folder " * several + "| game | context | game score | vs context k-1 |"
+    md += [head, "|---" * (head.count("|") - 1) + "|"]
+    for row in rows:
+        entries = row["contexts"]
+        for prev, e in zip([None, *entries], entries):
+            if e["context"] == 1:
+                games = e["score_window_games"]
+                score = fmt(e["mean"]) + ((f" (best {games}-game average)" if e["best"] else
+                                           f" ({games}-game average at its step)") if games else "")
+            else:
+                score = fmt_stat(e, gain=True)
+            rel = fmt_rel(e["improvement_vs_previous"], e["n"], prev["n"]) if prev else "—"
+            md.append(f"| {row['source']} " * several + f"| {row['game']} | {e['context']} | {score} | {rel} |")
+    return "\n".join(md) + "\n"
 
 
 # ----- curves ----------------------------------------------------------------------------------------------------
@@ -826,17 +840,61 @@ def write_tables(out: Path, sources: list[Source], final_steps: int) -> tuple[li
         missing += [f"{s.label}: {m}" if several else m for m in s.missing]
         sourced_groups.append((s, groups))
         sourced_chains.append((s, chains(groups)))
-    notes = ("\n## Missing or incomplete\n\n" + "\n".join(f"- {m}" for m in missing) + "\n") if missing else ""
     source_list = [{"label": s.label, "paths": [str(p) for p in s.inputs]} for s in sources]
     tables = [("table_4_4", table_4_4(sourced_groups, final_steps))]
     if any(chain_list for _, chain_list in sourced_chains):
         tables.append(("table_4_5", table_4_5(sourced_chains, final_steps)))
-    for stem, (md, rows) in tables:
-        write_text(out / f"{stem}.md", md + notes)
-        write_text(out / f"{stem}.json", json.dumps({"final_steps": final_steps, "sources": source_list, "rows": rows,
-                                                      "missing": missing}, indent=2) + "\n")
+    for stem, (md, rows, window) in tables:
+        write_text(out / f"{stem}.md", md + missing_md(missing))
+        write_text(out / f"{stem}.json", json.dumps({"final_steps": final_steps, "window": window,
+                                                      "sources": source_list, "rows": rows, "missing": missing},
+                                                     indent=2) + "\n")
         written += [f"{stem}.md", f"{stem}.json"]
     return written, sourced_groups, sourced_chains, missing
+
+
+def missing_md(missing: list[str]) -> str:
+    return ("\n## Missing or incomplete\n\n" + "\n".join(f"- {m}" for m in missing) + "\n") if missing else ""
+
+
+def seed_lengths(stem: str, rows: list[dict]) -> list[int]:
+    """The compared runs' lengths in agent steps, from a table's rows (a table_*.json written before it held its
+    window's text)."""
+    stats_of = ([a for row in rows for a in row["agents"].values()] if stem == "table_4_4" else
+                [e for row in rows for e in row["contexts"][1:]])
+    return [seed["last_step"] for a in stats_of for seed in a["seeds"].values()]
+
+
+def redraw_tables(folder: Path, out: Path) -> tuple[list[str], list[str]]:
+    """A committed pipeline folder without its run folders: Table 4.4 and 4.5 from the rows of its table_4_4.json
+    and table_4_5.json, as report.py wrote them from the runs (issue 43.4); the files written, and a line for each
+    table of an earlier format (before its rows named their source), whose committed markdown stands."""
+    written, kept = [], []
+    for stem, render in (("table_4_4", table_4_4_md), ("table_4_5", table_4_5_md)):
+        path = folder / f"{stem}.json"
+        if not path.is_file():
+            continue
+        try:
+            table = json.loads(path.read_text())
+            if "sources" not in table:
+                kept.append(f"{path}: written by an earlier report.py (no sources field), its {stem}.md stands, "
+                            f"not redrawn")
+                continue
+            window = table.get("window") or window_text(seed_lengths(stem, table["rows"]), table["final_steps"])
+            md = render(table["rows"], window, several=len(table["sources"]) > 1)
+            md += missing_md(table.get("missing", []))
+        except json.JSONDecodeError as e:
+            raise ReportError(f"{path}: not JSON ({e.msg} at line {e.lineno}), expected a table written by "
+                              f"report.py") from None
+        except (KeyError, TypeError, IndexError, AttributeError) as e:
+            raise ReportError(f"{path}: field {e} missing or malformed, expected a table written by report.py") \
+                from None
+        write_text(out / f"{stem}.md", md)
+        written.append(f"{stem}.md")
+        if out.resolve() != folder.resolve():
+            write_text(out / f"{stem}.json", path.read_text())
+            written.append(f"{stem}.json")
+    return written, kept
 
 
 def write_curves(out: Path, sourced_chains: list[tuple[Source, list[Chain]]], points: int) -> list[str]:
@@ -900,26 +958,37 @@ def report(args: Args) -> dict:
         args, sources, [p for _, p, _ in whole_games])
     if args.pool and len(sources) > 1:
         sources = [pooled(sources)]
-    runless = []  # a committed results folder: its whole games redraw, its tables and curves need the run folders
+    runless = []  # a committed results folder: its tables and whole games redraw, its curves need the run folders
     for s in sources:
         read_runs(s)
         if not s.runs:
-            runless.append(", ".join(map(str, s.inputs)))
-    if runless and not whole_games:
-        raise ReportError(f"{'; '.join(runless)}: no run folders with args.json and no whole_games.json, expected a "
-                          f"pipeline folder, run folders or --whole-games FILE")
+            runless.append(s.root)
+    if runless and not whole_games and not any((f / "table_4_4.json").is_file() for f in runless):
+        raise ReportError(f"{'; '.join(map(str, runless))}: no run folders with args.json, no table_4_4.json and no "
+                          f"whole_games.json, expected a pipeline folder, run folders or --whole-games FILE")
     sources = [s for s in sources if s.runs]
     out.mkdir(parents=True, exist_ok=True)
     written, missing, groups = [], [], []
     if sources:
         written, groups, sourced_chains, missing = write_tables(out, sources, args.final_steps)
         written += write_curves(out, sourced_chains, args.grid_points)
+    for folder in runless if not sources else []:  # beside run folders its tables would overwrite theirs
+        tables, kept = redraw_tables(folder, out)
+        written += tables
+        missing += kept
+        redrawn = " and ".join(f for f in tables if f.endswith(".md"))
+        games = any(p == folder / "whole_games.json" for _, p, _ in whole_games)
+        missing.append(f"{folder}: no run folders (not committed): "
+                       + (f"{redrawn} redrawn from the rows of its json; " if redrawn else "no table redrawn; ")
+                       + "the curves need the run folders, not redrawn"
+                       + ("; the whole-game tables redrawn from whole_games.json" if games else ""))
+    if sources:
+        missing += [f"{f}: no run folders (not committed), not reported beside run folders: report it alone"
+                    for f in runless]
     if whole_games:
         written += write_whole_games(out, whole_games, args.bootstrap_resamples, args.bootstrap_seed)
-    # without the run folders nothing this report did not write is stale: the committed tables stay
+    # without the run folders nothing this report did not write is stale: the committed files stay
     removed = remove_stale(out, written) if not runless else []
-    missing += [f"{r}: no run folders (not committed): Table 4.4 and the curves need them, not redrawn; the whole-game "
-                f"tables redrawn from whole_games.json" for r in runless]
     return {"out": out, "written": written, "removed": removed, "missing": missing,
             "runs": sum(len(s.runs) for s in sources), "groups": sum(len(g) for _, g in groups),
             "sources": len(sources), "whole_games": len(whole_games)}

@@ -14,13 +14,17 @@ out the start-up.
 Backends (fixed configs, one torch thread for MinAtar as in the issue, the default threads for Atari):
 - minatar: MinAtar/Breakout-v1, 204,800 agent steps, 16 envs x 128 steps, 4 minibatches, 4 epochs, lr 2.5e-4;
 - atari: BreakoutNoFrameskip-v4, the thesis config (Table 4.1 defaults), 10,000 agent steps;
-- minatar_default: the minatar config without --torch-threads 1, i.e. each commit's default threads.
+- minatar_default: the minatar config without --torch-threads 1, i.e. each commit's default threads;
+- minatar_startup: 256 agent steps of MinAtar/Seaquest-v1 (4 envs x 16 steps, 1 epoch): a tiny stage, as the
+  tests and every pipeline stage start one, whose cost is the process's imports and set-up (issue 43.12).
+Each run also reports its CPU-seconds (user + system of the process and its children).
 """
 
 from __future__ import annotations
 
 import os
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -39,6 +43,9 @@ TRAINER_ARGS = {
 }
 # the MinAtar config with each commit's own default threads (issue 40 changed the default to one thread)
 TRAINER_ARGS["minatar_default"] = TRAINER_ARGS["minatar"][:-2]
+TRAINER_ARGS["minatar_startup"] = ["--env-id", "MinAtar/Seaquest-v1", "--total-timesteps", "256", "--num-envs", "4",
+                                   "--num-steps", "16", "--num-minibatches", "2", "--update-epochs", "1",
+                                   "--score-window-episodes", "4", "--save-every-updates", "1", "--torch-threads", "1"]
 SPS_LINE = re.compile(r"SPS (\d+)")
 
 
@@ -75,21 +82,26 @@ def wait_for_idle(args: Args) -> float:
     return os.getloadavg()[0]
 
 
-def run_trainer(tree: Path, backend: str) -> tuple[float, int | None]:
-    """One whole trainer process in a fresh folder: its wall seconds and its last logged SPS."""
+def child_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_trainer(tree: Path, backend: str) -> tuple[float, float, int | None]:
+    """One whole trainer process in a fresh folder: its wall seconds, its CPU-seconds and its last logged SPS."""
     env = {**os.environ, "WANDB_MODE": "disabled", "PYTHONPATH": str(tree)}
-    if backend == "minatar":
+    if backend in ("minatar", "minatar_startup"):
         env["OMP_NUM_THREADS"] = "1"
     with tempfile.TemporaryDirectory() as out:
         command = [sys.executable, str(tree / "ppo_pnn_memento.py"), *TRAINER_ARGS[backend], "--wandb-mode",
                    "disabled"]
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), child_cpu_s()
         done = subprocess.run(command, cwd=out, env=env, capture_output=True, text=True)
-        seconds = time.perf_counter() - start
+        seconds, cpu = time.perf_counter() - start, child_cpu_s() - cpu
     if done.returncode != 0:
         raise SystemExit(f"error: the trainer of {tree} failed ({backend}):\n{done.stderr[-2000:]}")
     sps = SPS_LINE.findall(done.stdout + done.stderr)
-    return seconds, int(sps[-1]) if sps else None
+    return seconds, cpu, int(sps[-1]) if sps else None
 
 
 def main(args: Args) -> None:
@@ -110,26 +122,28 @@ def main(args: Args) -> None:
                 got = []
                 for name, tree in zip("AB", trees):
                     load = wait_for_idle(args)
-                    seconds, sps = run_trainer(tree, backend)
-                    got.append((seconds, sps, load))
-                    print(f"{backend} pair {pair + 1} {name}: {seconds:6.1f} s, trainer SPS {sps}, "
+                    seconds, cpu, sps = run_trainer(tree, backend)
+                    got.append((seconds, sps, load, cpu))
+                    print(f"{backend} pair {pair + 1} {name}: {seconds:6.1f} s, {cpu:6.1f} CPU-s, trainer SPS {sps}, "
                           f"load before {load:.2f}{'  (NOT idle)' if load >= args.max_load else ''}", flush=True)
                 rows.append(got)
             ratios = np.array([b[0] / a[0] for a, b in rows])
             sps_ratios = [b[1] / a[1] for a, b in rows if a[1] and b[1]]
-            summary.append((backend, rows, ratios, sps_ratios))
+            cpu_ratios = np.array([b[3] / a[3] for a, b in rows])
+            summary.append((backend, rows, ratios, sps_ratios, cpu_ratios))
     finally:
         if not args.work_dir:
             for tree in trees:
                 subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=REPO, capture_output=True)
-    print(f"\n{'backend':8s} {'A s (median)':>12s} {'B s (median)':>12s} {'B/A wall':>9s} {'min-max':>12s} "
-          f"{'B/A SPS':>8s}  max load")
-    for backend, rows, ratios, sps_ratios in summary:
+    print(f"\n{'backend':15s} {'A s (median)':>12s} {'B s (median)':>12s} {'B/A wall':>9s} {'min-max':>12s} "
+          f"{'B/A CPU-s':>9s} {'min-max':>12s} {'B/A SPS':>8s}  max load")
+    for backend, rows, ratios, sps_ratios, cpu_ratios in summary:
         a_s, b_s = np.median([r[0][0] for r in rows]), np.median([r[1][0] for r in rows])
         sps = f"{np.median(sps_ratios):8.3f}" if sps_ratios else f"{'-':>8s}"
         load = max(x[2] for r in rows for x in r)
-        print(f"{backend:8s} {a_s:12.1f} {b_s:12.1f} {np.median(ratios):9.3f} "
-              f"{ratios.min():5.3f}-{ratios.max():5.3f} {sps}  {load:.2f}")
+        print(f"{backend:15s} {a_s:12.1f} {b_s:12.1f} {np.median(ratios):9.3f} "
+              f"{ratios.min():5.3f}-{ratios.max():5.3f} {np.median(cpu_ratios):9.3f} "
+              f"{cpu_ratios.min():5.3f}-{cpu_ratios.max():5.3f} {sps}  {load:.2f}")
 
 
 if __name__ == "__main__":

@@ -380,6 +380,12 @@ def transfer_md(t: dict, args) -> list[str]:
     return lines
 
 
+def column_1_share(res: dict, layer: str) -> str:
+    """Column 1's AFS share in one layer of a transfer result, with its CI."""
+    row = next(x for x in res["rows"] if x["layer"] == layer and x["column"] == 1)
+    return fmt_ci(row["afs"], row["afs_ci"], 2)
+
+
 def trained_vs_untrained(t: dict) -> list[str]:
     """Per random_column_pnn checkpoint with its Memento-PNN twin (the same run name but the mode): the earlier column's
     AFS per layer in both. The twins differ only in whether the frozen column learned (issue 39), so a larger share
@@ -390,12 +396,9 @@ def trained_vs_untrained(t: dict) -> list[str]:
         twin = by_run.get(res["run"].replace("random_column_pnn", "memento_pnn"))
         if res["mode"] != "random_column_pnn" or twin is None or twin["num_columns"] != res["num_columns"]:
             continue
-        def share(r: dict, layer: str) -> str:
-            row = next(x for x in r["rows"] if x["layer"] == layer and x["column"] == 1)
-            return fmt_ci(row["afs"], row["afs_ci"], 2)
         layers = [name for name in res["layers"] if name in twin["layers"]]
         out.append(f"Column 1's AFS share, trained base column ({twin['run']}) against the same column untrained "
-                   f"({res['run']}): " + "; ".join(f"{name} {share(twin, name)} vs {share(res, name)}"
+                   f"({res['run']}): " + "; ".join(f"{name} {column_1_share(twin, name)} vs {column_1_share(res, name)}"
                                                    for name in layers) + ".")
     return out
 

@@ -48,10 +48,23 @@ class MinAtarSpec:
 
 
 def _minatar_environment():
+    """minatar's Environment without its rendering imports: matplotlib and seaborn (with pandas and scipy) cost 2.3 of
+    the 2.5 CPU-s of importing it, and only its display methods use them (FACTS.md), which nothing here calls."""
     import logging
+    import sys
 
-    logging.getLogger().setLevel(max(logging.getLogger().level, logging.ERROR))  # its rendering-import warning
-    from minatar.environment import Environment
+    blocked = [name for name in ("matplotlib", "seaborn") if name not in sys.modules]
+    root, level = logging.getLogger(), logging.getLogger().level
+    try:
+        for name in blocked:
+            sys.modules[name] = None  # an import of it fails at once; minatar catches that and skips rendering
+        root.setLevel(max(level, logging.ERROR))  # its "Cannot import matplotlib and/or seaborn" warning
+        from minatar.environment import Environment
+    finally:
+        for name in blocked:
+            if sys.modules.get(name, 0) is None:
+                del sys.modules[name]
+        root.setLevel(level)
     return Environment
 
 

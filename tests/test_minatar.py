@@ -158,3 +158,27 @@ def test_a_stop_on_the_plateau_is_a_finished_run_not_an_interruption(tmp_path, m
     assert summary["plateau_step"] is not None and summary["global_step"] < 4096  # stopped there
     assert summary["interrupted"] is False  # exit code 0, as a finished run
     assert "curves: " in capsys.readouterr().out  # the summary says where the curves are
+
+
+def test_a_minatar_stage_starts_without_the_rendering_and_wandb_imports(tmp_path):
+    """A MinAtar trainer with --wandb-mode disabled imports neither minatar's rendering stack (matplotlib, seaborn:
+    2.3 CPU-s) nor wandb (1 CPU-s), and matplotlib still imports afterwards: the import cost of every stage process."""
+    import subprocess
+    import sys
+    root = Path(__file__).resolve().parents[1]
+    code = ("import logging, runpy, sys\n"
+            f"sys.path.insert(0, {str(root)!r})\n"
+            f"sys.argv = ['ppo_pnn_memento.py', '--env-id', 'MinAtar/Seaquest-v1', '--total-timesteps', '64', "
+            "'--num-envs', '2', '--num-steps', '32', '--num-minibatches', '1', '--update-epochs', '1', "
+            "'--wandb-mode', 'disabled']\n"
+            "try:\n"
+            f"    runpy.run_path({str(root / 'ppo_pnn_memento.py')!r}, run_name='__main__')\n"
+            "except SystemExit as e:\n"
+            "    assert not e.code, e.code\n"
+            "print('loaded', sorted(m for m in ('wandb', 'matplotlib', 'seaborn', 'pandas') if m in sys.modules))\n"
+            "import matplotlib.pyplot\n"
+            "print('root logger level', logging.getLogger().level)\n")
+    run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    assert "loaded []" in run.stdout and (tmp_path / "runs").is_dir()
+    assert "root logger level 30" in run.stdout  # minatar's warning silenced without leaving the root logger at ERROR

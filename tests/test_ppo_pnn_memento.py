@@ -196,7 +196,9 @@ def test_run_settings_reach_torch_wandb_and_the_env(monkeypatch, capsys):
     used = []  # torch's thread count inside the update (GAE runs between the rollout and the SGD)
     real_gae = ppo_pnn_memento.compute_gae
     monkeypatch.setattr(ppo_pnn_memento, "compute_gae", lambda *a: used.append(torch.get_num_threads()) or real_gae(*a))
-    train(Args(**{**TINY, "total_timesteps": 64}, torch_threads=1, wandb_group="asterix", wandb_job_type="train_c1"))
+    # offline: --wandb-mode disabled starts no wandb run at all (tests/test_minatar.py: not even its import)
+    train(Args(**{**TINY, "total_timesteps": 64, "wandb_mode": "offline"}, torch_threads=1, wandb_group="asterix",
+               wandb_job_type="train_c1"))
     restored = torch.get_num_threads()
     torch.set_num_threads(threads)
     assert set(used) == {1} and restored == 3  # set for the run, restored after it

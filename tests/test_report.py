@@ -363,3 +363,55 @@ def test_a_run_without_a_checkpoint_is_placed_by_its_stage(tmp_path):
     (row,) = json.loads((tmp_path / "r" / "table_4_4.json").read_text())["rows"]
     assert row["agents"]["pnn_normal"]["n"] == 1 and row["agents"]["base_final"]["n"] == 3
     assert "c2_pnn_normal_s1: incomplete (no checkpoint yet" in result.stdout
+
+
+def test_a_committed_folder_without_its_runs_redraws_its_tables_from_their_json(pipe, tmp_path):
+    """A results folder holds pipeline.json and the tables' json, not the run folders (issue 43.4): Table 4.4 and
+    4.5 redraw from their rows to the markdown the runs gave; an earlier format stays as committed; a broken table is
+    a one-line error naming the file and the field."""
+    full = tmp_path / "from_runs"
+    assert run_report(pipe, "--final-steps", "1024", "--out", full).returncode == 0
+    committed = tmp_path / "committed"
+    committed.mkdir()
+    for name in ("pipeline.json", "table_4_4.json", "table_4_5.json"):
+        (committed / name).write_bytes(((pipe if name == "pipeline.json" else full) / name).read_bytes())
+    again = run_report(committed, "--out", tmp_path / "redrawn")
+    assert again.returncode == 0, again.stderr
+    for stem in ("table_4_4", "table_4_5"):
+        assert (tmp_path / "redrawn" / f"{stem}.md").read_text() == (full / f"{stem}.md").read_text(), stem
+        assert json.loads((tmp_path / "redrawn" / f"{stem}.json").read_text()) == json.loads(
+            (full / f"{stem}.json").read_text())
+    assert "the curves need the run folders, not redrawn" in again.stdout
+    assert not (tmp_path / "redrawn" / "curves_MinAtar_Breakout-v1.png").exists()
+
+    # into the folder itself: the markdown again, the json untouched (a redraw loses nothing)
+    before = (committed / "table_4_4.json").read_bytes()
+    assert run_report(committed).returncode == 0
+    assert (committed / "table_4_4.json").read_bytes() == before
+    assert (committed / "table_4_4.md").read_text() == (full / "table_4_4.md").read_text()
+
+    # a table written before it held its window's text: the window from its rows' run lengths
+    for stem in ("table_4_4", "table_4_5"):
+        table = json.loads((full / f"{stem}.json").read_text())
+        del table["window"]
+        (committed / f"{stem}.json").write_text(json.dumps(table))
+    assert run_report(committed).returncode == 0
+    for stem in ("table_4_4", "table_4_5"):
+        assert (committed / f"{stem}.md").read_text() == (full / f"{stem}.md").read_text(), stem
+    (committed / "table_4_4.json").write_bytes(before)
+
+    # a table written before its rows named their source: its committed markdown stands
+    old = json.loads(before)
+    del old["sources"]
+    (committed / "table_4_4.json").write_text(json.dumps(old))
+    (committed / "table_4_4.md").write_text("the committed table")
+    kept = run_report(committed)
+    assert kept.returncode == 0 and "written by an earlier report.py (no sources field)" in kept.stdout
+    assert (committed / "table_4_4.md").read_text() == "the committed table"
+
+    old = json.loads(before)
+    del old["rows"][0]["checkpoint"]
+    (committed / "table_4_4.json").write_text(json.dumps(old))
+    broken = run_report(committed)
+    assert broken.returncode == 1 and "table_4_4.json: field 'checkpoint' missing" in broken.stderr
+    assert broken.stderr.count("\n") == 1

@@ -435,8 +435,9 @@ def new_run_dir(args, env_id: str, ranks: Ranks) -> Path:
 
 
 def start_wandb(stage: Stage, ranks: Ranks, run_dir: Path, state: dict, column: int, lineage: dict, env_info: dict):
-    """Rank 0's wandb run (the resumed run's id, if any; x axis global_step); None on the other ranks."""
-    if not ranks.is_main:
+    """Rank 0's wandb run (the resumed run's id, if any; x axis global_step); None on the other ranks and with
+    --wandb-mode disabled (its metrics go to metrics.jsonl alone, without the 1 CPU-s of importing wandb)."""
+    if not ranks.is_main or stage.args.wandb_mode == "disabled":
         return None
     import wandb
 

@@ -315,8 +315,7 @@ class Pipeline:
             actions[stage.name] = "left_out"
             # the reason once; the other stages that needed the checkpoint only say that they are left out
             said = any(a == "left_out" for n, a in actions.items() if n != stage.name)
-            print(f"==> [{stage.name}] " + ("left out (no plateau, above)" if said else str(e)), flush=True)
-            self.finish_record(stage, "left_out", str(e))
+            self.finish_record(stage, "left_out", str(e), shown="(no plateau, above)" if said else None)
             return None
         except PipelineError as e:
             actions[stage.name] = "failed"
@@ -394,7 +393,8 @@ class Pipeline:
                                                         + ("resumes it" if stage.kind == "train" else "restarts it"))
         self.finish_record(stage, "failed", failure or f"exit code {returncode}, see {r['log']}")
 
-    def finish_record(self, stage: Stage, status: str, note: str | None = None) -> None:
+    def finish_record(self, stage: Stage, status: str, note: str | None = None, shown: str | None = None) -> None:
+        """The stage's status and note into pipeline.json, and its line (`shown` instead of the note, if given)."""
         r = self.rec(stage.name)
         r["status"] = status
         if note:
@@ -406,7 +406,7 @@ class Pipeline:
             r["finished_at"] = now()
         self.save()
         done = sum(self.rec(s.name)["status"] == "done" for s in self.stages)  # the whole's progress (issue 32.9)
-        print(f"==> [{stage.name}] {status}" + (f": {note}" if note else "")
+        print(f"==> [{stage.name}] {status}" + (f" {shown}" if shown else f": {note}" if note else "")
               + (f" ({r['wall_s']:.1f} s)" if status == "done" else "")
               + f"; {done}/{len(self.stages)} stages done, {(time.time() - self.started) / 60:.1f} min in this run",
               flush=True)

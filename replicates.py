@@ -34,7 +34,7 @@ from cli.sections import check_numbers
 from protocol import preregistration
 from protocol.pipeline_plan import whole_games_json
 from reporting import stats
-from reporting.whole_games_report import draw_means_and_ecdfs
+from reporting.whole_games_report import draw_means_and_ecdfs, plural
 
 # the whole-game agents in table order, and the controls Memento-PNN (score selector) is compared with
 # (an agent that a replicate folder lacks, e.g. the committed results' before it existed, is left out of its report)
@@ -115,17 +115,20 @@ def read_replicates(folder: Path, context: int = 2) -> list[dict]:
     replicates = []
     for seed, entry in sorted(sweep["games"].items(), key=lambda kv: int(kv[0])):
         sub = folder / entry["out"]
-        record = read_json(sub / "pipeline.json", "a pipeline record")
+        # a replicate still running when the sweep record was written may have no record yet: its row, no data
+        started = entry.get("status") == "done" or (sub / "pipeline.json").is_file()
+        record = read_json(sub / "pipeline.json", "a pipeline record") if started else {}
+        stages = record.get("stages", {})
         c1 = record.get("selections", {}).get("c1", {})
-        base = record["stages"].get(f"c1_base_s{seed}", {})
-        done = [s for s in record["stages"].values() if s.get("status") == "done"]
+        base = stages.get(f"c1_base_s{seed}", {})
+        done = [s for s in stages.values() if s.get("status") == "done"]
         r = {"seed": int(seed), "folder": entry["out"], "status": entry.get("status"),
              "plateau_step": (c1.get("plateau_steps") or {}).get(f"c1_base_s{seed}"),
              "checkpoint": c1.get("checkpoint"), "checkpoint_agent_steps": c1.get("checkpoint_agent_steps"),
              "selection": (c1.get("selected") or {}).get(f"c1_base_s{seed}"), "base_wall_s": base.get("wall_s"),
              "commits": sorted({str(s.get("code", {}).get("commit"))[:12] for s in done}),
              "budget": None, "scores": {}, "shares": {}, "args": record.get("args", {})}
-        train = next((s for n, s in record["stages"].items() if n.startswith(f"c{context}_") and s.get("argv")),
+        train = next((s for n, s in stages.items() if n.startswith(f"c{context}_") and s.get("argv")),
                      None)
         if train is not None and "--total-timesteps" in train["argv"]:
             r["budget"] = int(train["argv"][train["argv"].index("--total-timesteps") + 1])
@@ -329,9 +332,9 @@ def markdown(result: dict) -> str:
         return "\n".join(md + departure_lines(result)) + "\n"
     games = next(iter(agents.values()))["games_per_replicate"]
     md += ["", "## Whole games from the real start\n",
-           f"{n} replicates x {games} games per agent, whole-game seed {result['whole_game_seed']} (disjoint from the "
-           f"buffer, selection and probe seeds): every agent and replicate plays the same {games} games, so an "
-           f"agent's numbers rest on {games} distinct games and {n} bases. Mean and IQM CIs: the bootstrap that draws "
+           f"{plural(n, 'replicate')} x {games} games per agent, whole-game seed {result['whole_game_seed']} "
+           f"(disjoint from the buffer, selection and probe seeds): every agent and replicate plays the same {games} "
+           f"games, so an agent's numbers rest on {games} distinct games and {plural(n, 'base')}. Mean and IQM CIs: the bootstrap that draws "
            f"replicates and game indices together ({result['bootstrap']['resamples']:,} resamples, seed "
            f"{result['bootstrap']['seed']}); t-interval: Student's t over the {n} replicate means (what {n} bases "
            f"support).\n",
@@ -367,7 +370,7 @@ def pair_sections(result: dict) -> list[str]:
           "sign-flip test of the mean difference over the bases (two-sided); Holm p: Holm-adjusted within the "
           f"contrast's family. Verdict: higher / lower when the Holm p is below alpha {alpha:g}. Intervals: the "
           "earlier rule, higher / lower when the bootstrap CI and the t-interval both exclude 0.\n",
-          f"With {n} bases the smallest two-sided sign-flip p is 2^(1-{n}) = {min_p:.4g}"
+          f"With {plural(n, 'base')} the smallest two-sided sign-flip p is 2^(1-{n}) = {min_p:.4g}"
           + (f", not below alpha {alpha:g}: no contrast can be called higher or lower by the test (not testable)."
              if min_p >= alpha else f"; after Holm over a family of m contrasts the smallest is m x {min_p:.4g}.")]
     if result.get("preregistration") is None:
@@ -436,7 +439,8 @@ def departures(folder: Path, prereg: preregistration.Preregistration, replicates
     """preregistration.departures over the sweep's records, and what only the report sees: a planned contrast or
     agent without whole games, a plateaued base outside the statistics, another alpha."""
     sweep = read_json(folder / "replicates_sweep.json", "the record of pipeline.py --replicates")
-    records = {r["seed"]: read_json(folder / r["folder"] / "pipeline.json", "a pipeline record") for r in replicates}
+    records = {r["seed"]: read_json(folder / r["folder"] / "pipeline.json", "a pipeline record") for r in replicates
+               if (folder / r["folder"] / "pipeline.json").is_file()}  # a running base may have none yet
     out = preregistration.departures(prereg, sweep, records)
     if matrices:  # with no whole games at all, the markdown says so once
         out += [f"agent {a} has no whole games in every replicate: not reported" for a in prereg.agents
@@ -497,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ReportError, preregistration.PreregistrationError) as e:
         raise SystemExit(f"error: {' '.join(str(e).split())}") from None
     out = Path(args.out or args.folder)
-    print(f"{result['env_id']}, context {args.context}: {len(result['replicate_seeds'])} replicates in the "
+    print(f"{result['env_id']}, context {args.context}: {plural(len(result['replicate_seeds']), 'replicate')} in the "
           f"statistics; {out / (output_stem(args.context) + '.md')}")
     for p in result["pairs"].values():
         print(f"  {p['x']} - {p['y']}: {ci(p['difference'])} (t {ci(p['t_interval'])}), sign-flip p "

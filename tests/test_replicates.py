@@ -112,6 +112,9 @@ def test_a_base_without_a_plateau_is_left_out(tmp_path):
     assert p["selections"]["c1"]["left_out"] == ["c1_base_s1"]
     assert not (out / "runs" / "c2_memento_pnn_s1").exists()
     assert "no base seed plateaued" in run.stdout
+    # the reason, which names the flag, once: the other stages that needed the checkpoint point to it
+    assert run.stdout.count("the rule checks every --plateau-window-steps of --train-args") == 1
+    assert "left_out (no plateau, above)" in run.stdout
 
 
 def test_context_3_pairs_memento_pnn_with_its_one_column_fewer_self_on_the_same_games(sweep, tmp_path):
@@ -239,6 +242,21 @@ def test_a_redraw_of_a_committed_folder_keeps_everything(tmp_path, context):
         assert run.returncode == 0, run.stderr[-2000:]
         assert json.loads((other / "replicates.json").read_text())["curves"] == committed["curves"]
         assert all((other / c).read_text() == (folder / c).read_text() for c in committed["curves"])
+
+
+def test_a_base_still_running_is_a_row_without_data(tmp_path):
+    """An interim report of a sweep in progress: a base that replicates_sweep.json lists as running and that has no
+    pipeline.json yet is a row of the bases table, not an error, and the statistics are those of the done bases."""
+    folder = committed_copy(tmp_path, "breakout")
+    sweep = json.loads((folder / "replicates_sweep.json").read_text())
+    sweep["games"]["9"] = {**sweep["games"]["1"], "status": "running", "out": "base_s9"}
+    (folder / "replicates_sweep.json").write_text(json.dumps(sweep))
+    run = subprocess.run([sys.executable, str(ROOT / "replicates.py"), str(folder), "--out", str(tmp_path / "out")],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    md = (tmp_path / "out" / "replicates.md").read_text()
+    assert "| 9 | running | — | — |" in md and "6 base seeds, 5 plateaued and completed, 5 in the statistics" in md
+    assert json.loads((tmp_path / "out" / "replicates.json").read_text())["replicate_seeds"] == [1, 2, 3, 4, 5]
 
 
 def test_a_preregistration_reports_its_primary_contrasts_first_and_every_departure(tmp_path):

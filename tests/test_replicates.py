@@ -2,7 +2,8 @@
 seed, each with its own selection and buffer, compared agents (the no-laterals control included) at a budget that
 is a multiple of the base checkpoint's steps, the same whole games for every agent and replicate; a base without a
 plateau left out (exit 3); replicates.py's paired tables from those files, its verdicts from the Holm-adjusted
-sign-flip test over bases, a pre-registration's families, and a redraw of a committed folder that loses nothing."""
+sign-flip test over bases, a pre-registration's families, a redraw of a committed folder that loses nothing, and
+records collected into results/ that name no path of the machine."""
 
 import json
 import subprocess
@@ -301,3 +302,30 @@ def stats_holm(p):
     from reporting import stats
 
     return stats.holm(p)
+
+
+def test_collected_records_name_no_path_of_this_machine(sweep, tmp_path):
+    """results/collect_records.py copies a finished base's records and its analyze.py folder into results/: every
+    absolute path of the sweep becomes relative, the numbers and the figures stay byte for byte."""
+    copy = tmp_path / "sweep"
+    subprocess.run(["cp", "-r", str(sweep[0]), str(copy)], check=True)
+    base = copy / "base_s1"
+    analysis = base / "analysis"
+    analysis.mkdir()
+    (analysis / "analysis.md").write_text(f"start states: {base}/buffers/c1_buffer.npz; AFS 0.971\n"
+                                          f"- `python analyze.py {base} --parts transfer`\n")
+    (analysis / "transfer.json").write_text(json.dumps({"checkpoint": f"{base}/runs/c2/latest.pt", "afs": 0.971}))
+    png = bytes(range(256))
+    (analysis / "transfer.png").write_bytes(png)
+    out = tmp_path / "results"
+    run = subprocess.run([sys.executable, str(ROOT / "results" / "collect_records.py"), str(copy), "base_s1",
+                          str(out)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    texts = [p for p in (out / "base_s1").rglob("*") if p.suffix in (".md", ".json")]
+    assert out / "base_s1" / "pipeline.json" in texts and out / "base_s1" / "analysis" / "analysis.md" in texts
+    assert not [p for p in texts if str(tmp_path) in p.read_text()]
+    assert (out / "base_s1" / "analysis" / "analysis.md").read_text() == (
+        "start states: buffers/c1_buffer.npz; AFS 0.971\n- `python analyze.py base_s1 --parts transfer`\n")
+    assert json.loads((out / "base_s1" / "analysis" / "transfer.json").read_text()) == {
+        "checkpoint": "runs/c2/latest.pt", "afs": 0.971}
+    assert (out / "base_s1" / "analysis" / "transfer.png").read_bytes() == png

@@ -1,8 +1,9 @@
 """Copy one finished replicate's records out of a sweep folder into results/, self-contained (issue 41: commit each
 base as it finishes): pipeline.json, whole_games*.json, every whole-game, buffer and selection summary, the base
-run's plateau checks (from its latest.pt), each run's compact curve, its `analyze.py` folder (`analysis/`, if written
-there), and nothing heavy (no checkpoint, buffer or run folder). Absolute paths of this machine become relative: the interpreter -> python, the repository's scripts -> their names, the sweep
-folder -> nothing (paths relative to the replicate's folder); numbers are untouched.
+run's plateau checks (from its latest.pt), each run's compact curve, its `analyze.py` folder (`analysis/`, if
+written there), and nothing heavy (no checkpoint, buffer or run folder). Absolute paths of this machine become
+relative: the interpreter -> python, the repository's scripts -> their names, the sweep folder -> nothing (paths
+relative to the replicate's folder); numbers are untouched.
 
     python analyze.py runs/seaquest_prereg/base_s10 --parts transfer     # optional: writes base_s10/analysis/
     python results/collect_records.py runs/seaquest_prereg base_s10 results/minatar/seaquest_prereg
@@ -42,19 +43,17 @@ def main(sweep: str, name: str, out: str) -> None:
                          f"finished replicate")
     files = [replicate / "pipeline.json", *replicate.glob("whole_games*.json"),
              *replicate.glob("buffers/*.summary.json"), *replicate.glob("whole_games/*.summary.json"),
-             *replicate.glob("selections/*.json")]
-    for f in files:
+             *replicate.glob("selections/*.json"), *replicate.glob("analysis/*.md"),
+             *replicate.glob("analysis/*.json")]
+    figures = sorted(replicate.glob("analysis/*.png"))  # analyze.py's figures, copied as they are
+    for f in files + figures:
         dest = target / f.relative_to(replicate)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        dest.write_text(relative(f.read_text(), sweep, replicate))
-    for f in sorted(replicate.glob("analysis/*")):  # analyze.py's report: its text names checkpoints and commands
-        dest = target / f.relative_to(replicate)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        if f.suffix in (".md", ".json"):
-            dest.write_text(relative(f.read_text(), sweep, replicate))
-        else:
+        if f in figures:
             dest.write_bytes(f.read_bytes())
-        files.append(f)
+        else:
+            dest.write_text(relative(f.read_text(), sweep, replicate))
+    files += figures
     checks = {}
     for run in sorted(replicate.glob("runs/c1_base_s*/latest.pt")):
         state = torch.load(run, map_location="cpu", weights_only=True)["train_state"]
